@@ -1,0 +1,62 @@
+"""jaxmpc: batched, differentiable policy-regularized MPC of quadruped gaits in JAX.
+
+After Bledt, Wensing and Kim, "Policy-Regularized Model Predictive Control to
+Stabilize Diverse Quadrupedal Gaits for the MIT Cheetah".  Equation numbers in
+docstrings are the paper's; modelling choices it leaves open are fixed in
+``docs/spec.md``.
+"""
+
+from importlib.metadata import PackageNotFoundError as _PackageNotFoundError
+from importlib.metadata import version as _version
+
+from jaxmpc._exchange import FORMAT_VERSION as FORMAT_VERSION
+from jaxmpc._exchange import ProblemFile as ProblemFile
+from jaxmpc._exchange import load_problem as load_problem
+from jaxmpc._exchange import save_problem as save_problem
+from jaxmpc._gaits import GAITS as GAITS
+from jaxmpc._gaits import MAX_PHASES as MAX_PHASES
+from jaxmpc._gaits import Gait as Gait
+from jaxmpc._gaits import GaitTable as GaitTable
+from jaxmpc._gaits import Horizon as Horizon
+from jaxmpc._gaits import gait_table as gait_table
+from jaxmpc._gaits import get_gait as get_gait
+from jaxmpc._gaits import horizon as horizon
+from jaxmpc._gaits import make_gait as make_gait
+from jaxmpc._model import continuous_dynamics as continuous_dynamics
+from jaxmpc._model import discrete_dynamics as discrete_dynamics
+from jaxmpc._model import split_input as split_input
+from jaxmpc._model import wrench as wrench
+from jaxmpc._params import Params as Params
+from jaxmpc._params import Weights as Weights
+from jaxmpc._params import hip_offsets as hip_offsets
+from jaxmpc._problem import EqualityResiduals as EqualityResiduals
+from jaxmpc._problem import InequalityResiduals as InequalityResiduals
+from jaxmpc._problem import Problem as Problem
+from jaxmpc._problem import build_problem as build_problem
+from jaxmpc._problem import build_problem_traced as build_problem_traced
+from jaxmpc._problem import dynamics_defects as dynamics_defects
+from jaxmpc._problem import equality_residuals as equality_residuals
+from jaxmpc._problem import inequality_residuals as inequality_residuals
+from jaxmpc._problem import max_violation as max_violation
+from jaxmpc._problem import objective as objective
+from jaxmpc._problem import seed_guess as seed_guess
+from jaxmpc._references import DesiredTrajectory as DesiredTrajectory
+from jaxmpc._references import desired_trajectory as desired_trajectory
+from jaxmpc._references import reference_inputs as reference_inputs
+from jaxmpc._scenarios import Perturbation as Perturbation
+from jaxmpc._scenarios import scenario_problem as scenario_problem
+from jaxmpc._simulator import DivisionResult as DivisionResult
+from jaxmpc._simulator import TruthState as TruthState
+from jaxmpc._simulator import apply_push as apply_push
+from jaxmpc._simulator import is_fallen as is_fallen
+from jaxmpc._simulator import measure as measure
+from jaxmpc._simulator import rk4_step as rk4_step
+from jaxmpc._simulator import simulate_division as simulate_division
+from jaxmpc._simulator import truth_state as truth_state
+from jaxmpc._simulator import vector_field as vector_field
+from jaxmpc import rotations as rotations
+
+try:
+    __version__ = _version("jaxmpc")
+except _PackageNotFoundError:  # running from a source tree that is not installed
+    __version__ = "0+unknown"

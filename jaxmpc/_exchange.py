@@ -1,0 +1,135 @@
+"""Problem exchange format: a self-describing ``.npz`` (SPEC §10).
+
+The layout is that of the independently built reference problems (keys and
+meanings in ``docs/exchange_format.md``), so problems written by another
+implementation load as they are, and ours load in theirs.  Files are read
+with ``allow_pickle=False``: loading never unpickles.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxmpc._problem import Problem
+
+__all__ = ["ProblemFile", "FORMAT_VERSION", "load_problem", "save_problem"]
+
+#: Written under the key ``format``; files without it (the reference layout) load too.
+FORMAT_VERSION = "jaxmpc-problem-1"
+
+# Problem field -> file key, where they differ.
+_KEY = {"mass": "m", "fixed": "foothold_fixed"}
+_REQUIRED = ("x0", "xd", "uref", "Q", "R", "QT", "dt", "contact", "link", "psi_d", "hips",
+             "footholds", "foothold_fixed", "m", "inertia", "gravity", "mu", "lmax")
+# Optional problem fields; NaN is allowed in the two marked ones (swing stages).
+_OPTIONAL = ("pref", "commands", "t_nodes", "touchdown_rel", "phase_id")
+_NAN_OK = {"pref", "touchdown_rel"}
+_BOOL = {"contact", "link", "foothold_fixed"}
+
+
+class ProblemFile(NamedTuple):
+    """What :func:`load_problem` returns.
+
+    Attributes:
+        problem: the :class:`~jaxmpc.Problem`.
+        meta: the other keys (gait, phase, N, K, constants such as z0, …) as
+            numpy values.
+        solution: keys starting with ``sol_`` (``sol_X``, ``sol_U``,
+            ``sol_obj``, …) without the prefix, or ``None`` when unsolved.
+    """
+
+    problem: Problem
+    meta: dict[str, Any]
+    solution: dict[str, np.ndarray] | None
+
+
+def _shapes(T: int) -> dict[str, tuple[int, ...]]:
+    return {
+        "x0": (12,), "xd": (T + 1, 12), "uref": (T, 24), "Q": (12,), "R": (24,), "QT": (12,),
+        "dt": (T,), "contact": (T, 4), "link": (T - 1, 4), "psi_d": (T,), "hips": (4, 3),
+        "footholds": (4, 3), "foothold_fixed": (4,), "m": (), "inertia": (3,), "gravity": (3,),
+        "mu": (), "lmax": (), "pref": (T, 4, 3), "commands": (T, 3), "t_nodes": (T + 1,),
+        "touchdown_rel": (T, 4), "phase_id": (T,),
+    }
+
+
+def save_problem(path: str | os.PathLike, problem: Problem, *, meta: dict[str, Any] | None = None,
+                 solution: dict[str, Any] | None = None) -> None:
+    """Write a problem (and optionally its solution) to ``path`` (``.npz``).
+
+    Args:
+        path: output file.
+        problem: the :class:`~jaxmpc.Problem` (unbatched).
+        meta: extra keys (e.g. ``gait_name``, ``N``, ``K``, ``z0``, ``cmd``);
+            values must be numbers, strings or arrays (no objects).
+        solution: solution keys without the ``sol_`` prefix (``X``, ``U``,
+            ``obj``, ``iters``, ``max_violation``, …).
+    """
+    out: dict[str, np.ndarray] = {"format": np.asarray(FORMAT_VERSION)}
+    for name, value in problem._asdict().items():
+        if value is not None:
+            out[_KEY.get(name, name)] = np.asarray(value)
+    for key, value in (meta or {}).items():
+        out.setdefault(key, np.asarray(value))
+    for key, value in (solution or {}).items():
+        out["sol_" + key] = np.asarray(value)
+    for key, value in out.items():
+        if value.dtype == object:
+            raise ValueError(f"cannot store key {key!r}: object arrays are not allowed")
+    np.savez(path, **out)
+
+
+def load_problem(path: str | os.PathLike) -> ProblemFile:
+    """Read and validate a problem file written by us or in the reference layout.
+
+    Checks that every required key is present, that shapes agree with the
+    number of stages ``T = len(dt)`` and that numeric data are finite (NaN is
+    allowed only in ``pref`` and ``touchdown_rel``, which mark swing stages).
+
+    Raises:
+        ValueError: naming the missing or malformed key.
+    """
+    try:
+        data = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as err:
+        raise ValueError(f"cannot read problem file {os.fspath(path)!r}: {err}") from None
+    with data:
+        arrays = {k: data[k] for k in data.files}
+    missing = [k for k in _REQUIRED if k not in arrays]
+    if missing:
+        raise ValueError(f"problem file {os.fspath(path)!r} lacks keys: {', '.join(missing)}")
+    if arrays["dt"].ndim != 1 or arrays["dt"].size < 2:
+        raise ValueError(f"key 'dt' must be a 1-D array of at least 2 stages, got shape {arrays['dt'].shape}")
+    shapes = _shapes(arrays["dt"].shape[0])
+    dtype = jnp.asarray(0.0).dtype
+    fields = {}
+    for name in Problem._fields:
+        key = _KEY.get(name, name)
+        if key not in arrays:
+            continue
+        value = arrays[key]
+        if value.shape != shapes[key]:
+            raise ValueError(f"key {key!r} must have shape {shapes[key]}, got {value.shape}")
+        if key in _BOOL:
+            fields[name] = jnp.asarray(value.astype(bool))
+        elif key == "phase_id":
+            fields[name] = jnp.asarray(value.astype(np.int32))
+        else:
+            if not np.issubdtype(value.dtype, np.number):
+                raise ValueError(f"key {key!r} must be numeric, got dtype {value.dtype}")
+            bad = ~np.isfinite(value) if key not in _NAN_OK else np.isinf(value)
+            if np.any(bad):
+                raise ValueError(f"key {key!r} must be finite")
+            fields[name] = jnp.asarray(value, dtype)
+    if np.any(arrays["dt"] < 0):
+        raise ValueError("key 'dt' must be non-negative")
+    problem = Problem(**fields)
+    used = {_KEY.get(n, n) for n in Problem._fields}
+    meta = {k: (v.item() if v.shape == () else v) for k, v in arrays.items()
+            if k not in used and not k.startswith("sol_")}
+    sol = {k[4:]: v for k, v in arrays.items() if k.startswith("sol_")} or None
+    return ProblemFile(problem=problem, meta=meta, solution=sol)

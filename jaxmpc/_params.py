@@ -1,0 +1,152 @@
+"""Physical parameters and cost weights (SPEC §1, §6; paper Tables I and II).
+
+Notation (SPEC §1): SI units, world frame x forward / y left / z up, ground at
+z = 0, leg order 0 FR, 1 FL, 2 HR, 3 HL.  Hips sit at ``(±L/2, ±W/2, 0)`` in the
+body frame.
+
+Both classes are frozen dataclasses registered as JAX pytrees: every numeric
+field is a leaf, so a batch of rollouts may carry a batch of parameters (model
+mismatch sweeps) and gradients flow into the weights (tuning).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import numpy as np
+
+__all__ = ["Params", "Weights", "hip_offsets", "validate_params", "validate_weights"]
+
+
+def _vec(*values: float) -> np.ndarray:
+    out = np.array(values, dtype=np.float64)
+    out.setflags(write=False)
+    return out
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Params:
+    """Body, contact and simulation parameters (Table II, SPEC §1–§2).
+
+    Attributes:
+        mass: body mass m, kg.
+        inertia: (3,) principal moments (Ixx, Iyy, Izz) of the body, kg m².
+        gravity: (3,) gravity vector, m/s² (points down: ``(0, 0, -9.81)``).
+        body_width: W, m (hip spacing across the body).
+        body_length: L, m (hip spacing along the body).
+        lmax: leg reach of the truth model, m (Table II).
+        lmax_mpc: reach used in the MPC constraint (23), m (SPEC §1 margin).
+        mu: friction coefficient of the linearised pyramid (24).
+        z0: nominal CoM height, m.
+        fall_height: a body below this height has fallen, m (SPEC §2).
+        fall_angle: |roll| or |pitch| above this has fallen, rad (SPEC §2).
+    """
+
+    mass: float = 33.0
+    inertia: np.ndarray = dataclasses.field(default_factory=lambda: _vec(0.50, 2.90, 2.90))
+    gravity: np.ndarray = dataclasses.field(default_factory=lambda: _vec(0.0, 0.0, -9.81))
+    body_width: float = 0.20
+    body_length: float = 0.70
+    lmax: float = 0.60
+    lmax_mpc: float = 0.56
+    mu: float = 0.3
+    z0: float = 0.45
+    fall_height: float = 0.15
+    fall_angle: float = 1.0
+
+
+def hip_offsets(params: Params):
+    """Hip positions in the body frame (SPEC §1).
+
+    Returns:
+        (4, 3) array, rows FR, FL, HR, HL: ``(±L/2, ±W/2, 0)``.
+    """
+    import jax.numpy as jnp
+
+    half_l = jnp.asarray(params.body_length) / 2
+    half_w = jnp.asarray(params.body_width) / 2
+    sx = jnp.array([1.0, 1.0, -1.0, -1.0])
+    sy = jnp.array([-1.0, 1.0, -1.0, 1.0])
+    return jnp.stack([sx * half_l, sy * half_w, jnp.zeros(4)], axis=-1)
+
+
+def _table_i_q() -> np.ndarray:
+    # Q_p, Q_Θ, Q_ṗ, Q_ω of Table I.
+    return _vec(0, 0, 5000, 500, 1000, 2500, 2500, 2500, 2500, 2.5, 2.5, 300)
+
+
+def _table_i_r() -> np.ndarray:
+    # (R_r, R_f) per foot, repeated for the four feet in input order (r_1, f_1, …).
+    out = np.tile(np.array([350.0, 350.0, 350.0, 0.25, 0.25, 0.001]), 4)
+    out.setflags(write=False)
+    return out
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Weights:
+    """Diagonal cost weights of eq. (15) and the terminal cost (SPEC §6).
+
+    Attributes:
+        Q: (12,) state weights for (p, Θ, ṗ, ω), Table I.
+        R: (24,) input weights for (r_1, f_1, …, r_4, f_4), Table I.
+        QT: (12,) terminal weights; SPEC §6 sets ``Q_T = Q``.
+    """
+
+    Q: np.ndarray = dataclasses.field(default_factory=_table_i_q)
+    R: np.ndarray = dataclasses.field(default_factory=_table_i_r)
+    QT: np.ndarray = dataclasses.field(default_factory=_table_i_q)
+
+
+def _finite_positive(name: str, value, *, allow_zero: bool = False) -> None:
+    arr = np.asarray(value, dtype=np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    if allow_zero:
+        if np.any(arr < 0):
+            raise ValueError(f"{name} must be non-negative, got {value!r}")
+    elif np.any(arr <= 0):
+        raise ValueError(f"{name} must be positive, got {value!r}")
+
+
+def validate_params(params: Params) -> Params:
+    """Check a concrete :class:`Params` and raise ``ValueError`` naming the bad field.
+
+    Only concrete (non-traced) parameters are checked; traced ones pass through.
+    """
+    if not isinstance(params, Params):
+        raise ValueError(f"params must be a jaxmpc.Params, got {type(params).__name__}")
+    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(params)):
+        return params
+    for name in ("mass", "body_width", "body_length", "lmax", "lmax_mpc", "mu", "z0",
+                 "fall_height", "fall_angle"):
+        value = getattr(params, name)
+        if np.shape(value) != ():
+            raise ValueError(f"params.{name} must be a scalar, got shape {np.shape(value)}")
+        _finite_positive(f"params.{name}", value)
+    if np.shape(params.inertia) != (3,):
+        raise ValueError(f"params.inertia must have shape (3,), got {np.shape(params.inertia)}")
+    _finite_positive("params.inertia", params.inertia)
+    if np.shape(params.gravity) != (3,):
+        raise ValueError(f"params.gravity must have shape (3,), got {np.shape(params.gravity)}")
+    g = np.asarray(params.gravity, dtype=np.float64)
+    if not np.all(np.isfinite(g)) or math.isclose(float(np.linalg.norm(g)), 0.0):
+        raise ValueError(f"params.gravity must be finite and non-zero, got {params.gravity!r}")
+    return params
+
+
+def validate_weights(weights: Weights) -> Weights:
+    """Check shapes and signs of concrete :class:`Weights`; raise ``ValueError``."""
+    if not isinstance(weights, Weights):
+        raise ValueError(f"weights must be a jaxmpc.Weights, got {type(weights).__name__}")
+    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(weights)):
+        return weights
+    for name, shape in (("Q", (12,)), ("R", (24,)), ("QT", (12,))):
+        value = getattr(weights, name)
+        if np.shape(value) != shape:
+            raise ValueError(f"weights.{name} must have shape {shape}, got {np.shape(value)}")
+        _finite_positive(f"weights.{name}", value, allow_zero=True)
+    return weights
