@@ -300,7 +300,7 @@ def simulate_division(
     return DivisionResult(
         state=state,
         fallen=down,
-        reach_events=jnp.sum(cut.astype(jnp.int32)),
+        reach_events=jnp.sum(cut, dtype=jnp.int32),
         reach_cut=cut,
         n_steps=steps,
     )

@@ -139,9 +139,12 @@ def _reference(state: TruthState, footholds, forces, active, params: Params, t_e
         f_total = sum((forces[j] for j in on), np.zeros(3))
         tau_world = sum((np.cross(footholds[j] - p, forces[j]) for j in on), np.zeros(3))
         tau_body = r.T @ tau_world
-        return np.concatenate([v, (r @ _np_skew(w)).ravel(), f_total / m + g, (tau_body - np.cross(w, inertia * w)) / inertia])
+        w_dot = (tau_body - np.cross(w, inertia * w)) / inertia
+        return np.concatenate([v, (r @ _np_skew(w)).ravel(), f_total / m + g, w_dot])
 
-    y0 = np.concatenate([np.asarray(state.p), np.asarray(state.rotation).ravel(), np.asarray(state.v), np.asarray(state.w)])
+    y0 = np.concatenate(
+        [np.asarray(state.p), np.asarray(state.rotation).ravel(), np.asarray(state.v), np.asarray(state.w)]
+    )
     sol = solve_ivp(rhs, (0.0, t_end), y0, method="DOP853", rtol=1e-11, atol=1e-12)
     y = sol.y[:, -1]
     return y[:3], y[3:12].reshape(3, 3), y[12:15], y[15:]
@@ -203,9 +206,12 @@ def _ground_below_hips(state: TruthState, params: Params):
 
 def test_forced_trajectory_matches_scipy(division):
     params = Params()
-    state = _state(p=(0.1, -0.05, 0.45), euler=(0.05, -0.1, 0.3), v=(0.2, -0.05, 0.05), w=(0.8, -0.5, 1.2))
-    footholds = _ground_below_hips(state, params) + np.array([0.03, -0.02, 0.0])
-    forces = np.array([[20.0, -10.0, 170.0], [7.0, 3.0, 0.0], [1.0, 2.0, 3.0], [-15.0, 5.0, 150.0]])
+    # A diagonal stance with unbalanced forces: over 0.5 s roll rate grows from
+    # 0.4 to ~1.9 rad/s and pitch from −0.1 to −0.24 rad, staying within reach.
+    state = _state(p=(0.1, -0.05, 0.45), euler=(0.05, -0.1, 0.3), v=(0.1, 0.0, 0.02), w=(0.4, -0.3, 0.5))
+    offsets = np.array([[0.03, -0.01, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-0.02, 0.01, 0.0]])
+    footholds = _ground_below_hips(state, params) + offsets
+    forces = np.array([[20.0, -2.0, 165.0], [7.0, 3.0, 0.0], [1.0, 2.0, 3.0], [-15.0, 3.0, 160.0]])
     contact = np.array([1.0, 0.0, 0.0, 1.0])  # FR and HL in stance; FL/HR forces must be ignored
     t_end = 0.5
     out = _run(division, state, footholds, forces, contact, t_end, params, 500)
@@ -216,7 +222,7 @@ def test_forced_trajectory_matches_scipy(division):
     np.testing.assert_allclose(out.state.v, v, rtol=0, atol=SCIPY_TOL)
     np.testing.assert_allclose(out.state.w, w, rtol=0, atol=SCIPY_TOL)
     # The motion is far from trivial (the test would notice a wrong torque).
-    assert np.linalg.norm(w - np.asarray(state.w)) > 0.1
+    assert np.linalg.norm(w - np.asarray(state.w)) > 1.0
 
 
 def test_vector_field_matches_numpy():
@@ -341,19 +347,20 @@ def test_foot_leaving_reach_is_cut_off_and_counted(division):
     params = Params()
     state = _state(v=(3.0, 0.0, 0.0))
     footholds = _ground_below_hips(state, params)
-    forces = np.tile([0.0, 0.0, 60.0], (4, 1))
-    contact = np.array([0.0, 1.0, 0.0, 1.0])  # both left feet
-    t, n = 0.3, 300
+    fz = 100.0
+    forces = np.tile([0.0, 0.0, fz], (4, 1))
+    contact = np.array([0.0, 1.0, 1.0, 0.0])  # diagonal FL + HR: no initial torque
+    t, n = 0.2, 200
     out = _run(division, state, footholds, forces, contact, t, params, n)
     assert int(out.reach_events) == 2 and not bool(out.fallen)
+    np.testing.assert_array_equal(out.reach_cut, [False, True, True, False])
     # Force acted only for part of the division: between free fall and full force.
     vz = float(out.state.v[2])
-    full = G[2] * t + 2 * 60.0 / params.mass * t
-    assert G[2] * t + 0.1 < vz < full - 0.1
+    assert G[2] * t + 0.1 < vz < G[2] * t + 2 * fz / params.mass * t - 0.1
     # Reach is lost when the hip is 0.6 m from the foot: horizontal travel
     # √(0.6² − 0.45²) ≈ 0.397 m at ~3 m/s, i.e. ~0.13 s of force.
-    t_contact = (vz - G[2] * t) / (2 * 60.0 / params.mass)
-    assert 0.1 < t_contact < 0.16
+    t_contact = (vz - G[2] * t) / (2 * fz / params.mass)
+    assert 0.1 < t_contact < 0.16, t_contact
 
 
 # ----------------------------------------------------------------------------
@@ -472,7 +479,8 @@ def test_gradient_through_division_matches_finite_differences(division):
 
 def test_vmap_over_batch_matches_single_calls(division):
     rng = np.random.default_rng(3)
-    plist = [_params(mass=m, inertia=i) for m, i in ((33.0, (0.5, 2.9, 2.9)), (30.0, (0.6, 2.5, 2.7)), (36.0, (0.4, 3.1, 3.0)))]
+    bodies = ((33.0, (0.5, 2.9, 2.9)), (30.0, (0.6, 2.5, 2.7)), (36.0, (0.4, 3.1, 3.0)))
+    plist = [_params(mass=m, inertia=i) for m, i in bodies]
     states = [
         _state(p=(0.0, 0.0, 0.45), euler=(0.1, 0.0, 0.2), v=(0.5, 0.0, 0.0), w=(0.2, 0.1, 0.0)),
         _state(p=(1.0, 0.5, 0.40), euler=(-0.2, 0.1, 2.0), v=(0.0, 0.3, 0.1), w=(0.0, -0.3, 0.5)),
@@ -484,13 +492,15 @@ def test_vmap_over_batch_matches_single_calls(division):
     contacts = [np.array([1.0, 0.0, 0.0, 1.0]), np.ones(4), np.zeros(4)]
     durations = [0.05, 0.08, 0.3]
     singles = [
-        _run(division, s, f, u, c, d, p, 60) for s, f, u, c, d, p in zip(states, footholds, forces, contacts, durations, plist)
+        _run(division, s, f, u, c, d, p, 60)
+        for s, f, u, c, d, p in zip(states, footholds, forces, contacts, durations, plist)
     ]
 
     def stack(*xs):
         return jnp.stack([jnp.asarray(x, float) for x in xs])
 
-    batched = jax.jit(jax.vmap(lambda *a: simulate_division(*a, n_substeps=60)))(
+    batch_division = jax.jit(jax.vmap(lambda *a: simulate_division(*a, n_substeps=60)))
+    batched = batch_division(
         jax.tree_util.tree_map(stack, *states),
         stack(*footholds),
         stack(*forces),
@@ -504,7 +514,7 @@ def test_vmap_over_batch_matches_single_calls(division):
     np.testing.assert_array_equal(batched.fallen, [False, False, True])
     np.testing.assert_array_equal(batched.reach_events, [0, 1, 0])
     # The zero-duration member (padding) is unchanged under vmap too.
-    zero = jax.jit(jax.vmap(lambda *a: simulate_division(*a, n_substeps=60)))(
+    zero = batch_division(
         jax.tree_util.tree_map(stack, *states),
         stack(*footholds),
         stack(*forces),
