@@ -1,0 +1,138 @@
+"""Dense Cholesky factorisation and solves that batch safely.
+
+Why not plain ``jnp.linalg.cholesky`` under ``vmap``: on the CPU, batched
+LAPACK calls run through a parallel batch map on XLA's thread pool, and inside
+a vmapped ``lax.while_loop`` (our batched solver) that deadlocked (jax 0.10.2,
+batch ≥ 32, seen repeatedly).  So :func:`factor` and :func:`solve` carry a
+``custom_vmap`` rule: a single problem uses LAPACK (fastest for one matrix),
+a batch uses the blocked algorithm below, written in matmuls and elementwise
+operations only, which batches as ordinary XLA code.  Either way a matrix
+that is not positive definite shows up as NaN in the factor (the caller
+checks), never as an error.
+
+Blocked algorithm: left-looking with a static block size; each diagonal block
+is factorised column by column and its inverse kept, the panel below it is a
+matmul with that inverse, and the solves reuse the stored inverses.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax.custom_batching import custom_vmap
+
+__all__ = ["CholeskyFactor", "cholesky", "cho_solve", "factor", "solve"]
+
+_BLOCK = 8
+
+
+class CholeskyFactor(NamedTuple):
+    """``M = L Lᵀ`` with the inverses of L's diagonal blocks.
+
+    Attributes:
+        L: (n, n) lower-triangular factor (NaN if M is not positive definite).
+        inv_diag: (n_blocks, b, b) inverses of the diagonal blocks of L.
+    """
+
+    L: jnp.ndarray
+    inv_diag: jnp.ndarray
+
+
+def _small_cholesky(A):
+    """Unblocked Cholesky of a small (b, b) block and the inverse of its factor."""
+    b = A.shape[0]
+    L = jnp.zeros_like(A)
+    for j in range(b):
+        d = jnp.sqrt(A[j, j] - jnp.dot(L[j, :j], L[j, :j]))
+        col = (A[j + 1:, j] - L[j + 1:, :j] @ L[j, :j]) / d
+        L = L.at[j, j].set(d).at[j + 1:, j].set(col)
+    # Inverse of the triangular factor by forward substitution on the identity.
+    inv = jnp.zeros_like(A)
+    for j in range(b):
+        row = (jnp.eye(b, dtype=A.dtype)[j] - L[j, :j] @ inv[:j]) / L[j, j]
+        inv = inv.at[j].set(row)
+    return L, inv
+
+
+def cholesky(M, block: int = _BLOCK) -> CholeskyFactor:
+    """Factorise a symmetric positive-definite (n, n) matrix (n padded to a multiple of ``block``)."""
+    n = M.shape[0]
+    nb = -(-n // block)
+    size = nb * block
+    if size != n:  # pad with an identity block: factor unchanged on the leading n × n
+        M = jnp.block([[M, jnp.zeros((n, size - n), M.dtype)],
+                       [jnp.zeros((size - n, n), M.dtype), jnp.eye(size - n, dtype=M.dtype)]])
+    L = jnp.zeros_like(M)
+    invs = []
+    for k in range(nb):
+        lo, hi = k * block, (k + 1) * block
+        left = L[lo:, :lo]  # (size - lo, lo) already computed columns
+        panel = M[lo:, lo:hi] - left @ L[lo:hi, :lo].T
+        L11, inv = _small_cholesky(panel[:block])
+        L = L.at[lo:hi, lo:hi].set(L11)
+        if hi < size:
+            L = L.at[hi:, lo:hi].set(panel[block:] @ inv.T)
+        invs.append(inv)
+    return CholeskyFactor(L=L[:n, :n] if size != n else L, inv_diag=jnp.stack(invs))
+
+
+def cho_solve(factor: CholeskyFactor, rhs):
+    """Solve ``M x = rhs`` for (n,) ``rhs`` with a :class:`CholeskyFactor` of M."""
+    L, invs = factor
+    n = L.shape[0]
+    nb, block = invs.shape[0], invs.shape[1]
+    size = nb * block
+    if size != n:
+        L = jnp.block([[L, jnp.zeros((n, size - n), L.dtype)],
+                       [jnp.zeros((size - n, n), L.dtype), jnp.eye(size - n, dtype=L.dtype)]])
+        rhs = jnp.concatenate([rhs, jnp.zeros(size - n, rhs.dtype)])
+    y = jnp.zeros_like(rhs)
+    for k in range(nb):  # forward: L y = rhs
+        lo, hi = k * block, (k + 1) * block
+        y = y.at[lo:hi].set(invs[k] @ (rhs[lo:hi] - L[lo:hi, :lo] @ y[:lo]))
+    x = jnp.zeros_like(rhs)
+    for k in reversed(range(nb)):  # backward: Lᵀ x = y
+        lo, hi = k * block, (k + 1) * block
+        x = x.at[lo:hi].set(invs[k].T @ (y[lo:hi] - L[hi:, lo:hi].T @ x[hi:]))
+    return x[:n]
+
+
+def _lapack_factor(M, block: int = _BLOCK) -> CholeskyFactor:
+    n = M.shape[0]
+    nb = -(-n // block)
+    L = jnp.linalg.cholesky(M)
+    # Same layout as the blocked factor; the LAPACK solve ignores the inverses.
+    return CholeskyFactor(L=L, inv_diag=jnp.zeros((nb, block, block), M.dtype))
+
+
+@custom_vmap
+def factor(M) -> CholeskyFactor:
+    """Cholesky factor of an (n, n) SPD matrix: LAPACK alone, blocked under vmap."""
+    return _lapack_factor(M)
+
+
+@factor.def_vmap
+def _factor_vmap(axis_size, in_batched, M):
+    del axis_size, in_batched
+    out = jax.vmap(cholesky)(M)
+    return out, CholeskyFactor(True, True)
+
+
+@custom_vmap
+def solve(fac: CholeskyFactor, rhs):
+    """Solve ``M x = rhs`` with :func:`factor`'s result: LAPACK alone, blocked under vmap."""
+    return jax.scipy.linalg.cho_solve((fac.L, True), rhs)
+
+
+@solve.def_vmap
+def _solve_vmap(axis_size, in_batched, fac, rhs):
+    fac_b, rhs_b = in_batched
+    fac = jax.tree_util.tree_map(
+        lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + x.shape), fac, fac_b)
+    if not rhs_b:
+        rhs = jnp.broadcast_to(rhs, (axis_size,) + rhs.shape)
+    if not fac_b.inv_diag:  # factorised outside the batch: rebuild the blocked factor
+        fac = jax.vmap(cholesky)(jnp.einsum("bij,bkj->bik", fac.L, fac.L))
+    return jax.vmap(cho_solve)(fac, rhs), True
