@@ -102,7 +102,7 @@ class SolverOptions:
         verbose: print per-iteration progress with ``jax.debug.print``.
     """
 
-    max_iterations: int = 30
+    max_iterations: int = 50
     tol_violation: float = 1e-6
     tol_stationarity: float = 1e-6
     tol_complementarity: float = 1e-6
@@ -230,6 +230,10 @@ def required_sizes(problem: Problem) -> tuple[int, int]:
     return max(slots, 1), max(holds, 1)
 
 
+# Stage loops are lax.scans; unrolling them fuses more but multiplies compile time.
+_UNROLL = 1
+
+
 def _force_scale(problem: Problem):
     return problem.mass * jnp.linalg.norm(problem.gravity) / 4
 
@@ -246,14 +250,16 @@ def _decode(z, problem: Problem, lay: Layout):
                         problem.footholds[None, :, :2])
     foot = jnp.concatenate([foot_xy, jnp.zeros((T, 4, 1), z.dtype)], axis=-1)
     r_ref = problem.uref.reshape(T, 4, 2, 3)[:, :, 0, :]
-    X = [problem.x0]
-    U = []
-    for i in range(T):  # T is small and static: unrolled so XLA fuses across stages
-        r = jnp.where(problem.contact[i][:, None], foot[i] - X[i][None, :3], r_ref[i])
-        u = jnp.stack([r, F[i]], axis=1).reshape(24)
-        U.append(u)
-        X.append(discrete_dynamics(X[i], u, problem.dt[i], problem.mass, problem.inertia, problem.gravity))
-    return jnp.stack(X), jnp.stack(U)
+
+    def stage(x, inp):
+        foot_i, f_i, r_ref_i, contact_i, dt_i = inp
+        r = jnp.where(contact_i[:, None], foot_i - x[None, :3], r_ref_i)
+        u = jnp.stack([r, f_i], axis=1).reshape(24)
+        x_next = discrete_dynamics(x, u, dt_i, problem.mass, problem.inertia, problem.gravity)
+        return x_next, (x_next, u)
+
+    _, (X, U) = lax.scan(stage, problem.x0, (foot, F, r_ref, problem.contact, problem.dt), unroll=_UNROLL)
+    return jnp.concatenate([problem.x0[None], X], axis=0), U
 
 
 def _encode(guess: Guess, problem: Problem, lay: Layout):
@@ -371,8 +377,8 @@ def _selection(problem: Problem, lay: Layout):
     slot_of = jnp.full((T * 4,), -1, jnp.int32).at[
         jnp.where(lay.slot_valid, lay.slot_stage * 4 + lay.slot_foot, T * 4)].set(
         jnp.arange(S, dtype=jnp.int32), mode="drop").reshape(T, 4)
-    f_idx = jnp.where(slot_of[..., None] >= 0, 3 * slot_of[..., None] + jnp.arange(3), n)  # (T, 4, 3)
-    h_idx = jnp.where(lay.hold_index[..., None] >= 0, 3 * S + 2 * lay.hold_index[..., None] + jnp.arange(2), n)
+    f_idx = jnp.where(slot_of[..., None] >= 0, 3 * slot_of[..., None] + jnp.arange(3)[None, None, :], n)  # (T, 4, 3)
+    h_idx = jnp.where(lay.hold_index[..., None] >= 0, 3 * S + 2 * lay.hold_index[..., None] + jnp.arange(2)[None, None, :], n)
     idx = jnp.concatenate([f_idx.reshape(T, 12), h_idx.reshape(T, 8)], axis=-1).astype(jnp.int32)
     w = jnp.where(idx < n, 1.0, 0.0).astype(dtype)
     w = w.at[:, :12].multiply(_force_scale(problem))
@@ -396,10 +402,12 @@ def _derivatives(z, lam, problem, lay) -> _Derivatives:
     idx, w, c = _selection(problem, lay)
     z_pad = jnp.concatenate([z, jnp.zeros(1, z.dtype)])  # index n reads 0
     V = w * z_pad[idx] + c
-    xs = [problem.x0]
-    for i in range(T):  # T small and static: unrolled
-        xs.append(_stage_next(xs[i], V[i], jax.tree_util.tree_map(lambda a: a[i], data), problem))
-    X = jnp.stack(xs)
+    def forward(x, inp):
+        x_next = _stage_next(x, inp[0], inp[1], problem)
+        return x_next, x_next
+
+    _, X = lax.scan(forward, problem.x0, (V, data), unroll=_UNROLL)
+    X = jnp.concatenate([problem.x0[None], X], axis=0)
     Xs = X[:-1]
     # Stage derivatives, lifted over stages.
     jac_phi = jax.vmap(jax.jacfwd(_stage_next, argnums=(0, 1)), in_axes=(0, 0, 0, None))(Xs, V, data, problem)
@@ -413,10 +421,12 @@ def _derivatives(z, lam, problem, lay) -> _Derivatives:
         jnp.where(lay.slot_valid, lam[4 * S:], 0.0))
     terminal = lambda x: jnp.sum(problem.QT * (problem.xd[-1] - x) ** 2)  # noqa: E731
     # Backward costates.
-    lam_next = [jax.grad(terminal)(X[-1])]
-    for i in range(T - 1, 0, -1):
-        lam_next.append(lx[i] + A[i].T @ lam_next[-1] + cx[i].T @ mu[i])
-    costate = jnp.stack(lam_next[::-1])  # (T, 12): λ_{i+1} for stage i
+    def backward(lam1, inp):
+        lx_i, a_i, cx_i, mu_i = inp
+        return lx_i + a_i.T @ lam1 + cx_i.T @ mu_i, lam1
+
+    # costate[i] = λ_{i+1}, the multiplier of stage i's dynamics.
+    _, costate = lax.scan(backward, jax.grad(terminal)(X[-1]), (lx, A, cx, mu), reverse=True, unroll=_UNROLL)
     grad_v = lv + jnp.einsum("tab,ta->tb", B, costate) + jnp.einsum("tjb,tj->tb", cv, mu)
     grad = jnp.zeros(n + 1, z.dtype).at[idx].add(w * grad_v)[:n]
 
@@ -438,11 +448,12 @@ def _derivatives(z, lam, problem, lay) -> _Derivatives:
     K = jnp.stack([K_full, K_gn])  # (2, T, 32, 32): both Hessians assembled in one pass
     # Forward sensitivities Z_i = dx_i/dz.
     BE = jax.vmap(lambda b, i, ww: jnp.zeros((12, n + 1), z.dtype).at[:, i].add(b * ww[None, :])[:, :n])(B, idx, w)
-    Zs = [jnp.zeros((12, n), z.dtype)]
-    for i in range(T):
-        Zs.append(A[i] @ Zs[i] + BE[i])
-    Z = jnp.stack(Zs)
-    Zi = Z[:-1]  # (T, 12, n)
+    def sensitivity(z_i, inp):
+        a_i, be_i = inp
+        return a_i @ z_i + be_i, z_i
+
+    Z_T, Zi = lax.scan(sensitivity, jnp.zeros((12, n), z.dtype), (A, BE), unroll=_UNROLL)  # Zi[i] = dx_i/dz
+    Z = jnp.concatenate([Zi, Z_T[None]], axis=0)
     Kxx, Kxv, Kvv = K[..., :12, :12], K[..., :12, 12:], K[..., 12:, 12:]
     H = jnp.einsum("tan,ktab,tbm->knm", Zi, Kxx, Zi) + (Z[-1].T @ (2 * problem.QT[:, None] * Z[-1]))[None]
     # Cross terms Zᵢᵀ K_xv Eᵢ and Eᵢᵀ K_vv Eᵢ by scatter: Eᵢ selects (scaled) entries of z.
@@ -485,24 +496,41 @@ def _derivatives_autodiff(z, lam, problem, lay) -> _Derivatives:
                         jac_g=jac_g, hess_gn=hess)
 
 
-def _factor(der: _Derivatives, s, lam, var_mask):
-    """Cholesky of the Newton matrix: exact Hessian if positive definite, else Gauss–Newton.
+def _factor(der: _Derivatives, s, lam, var_mask, differentiable: bool = False):
+    """Cholesky of the Newton matrix with as much of the exact Hessian as keeps it positive definite.
 
-    The Gauss–Newton matrix (the exact Hessian less the costate-weighted
-    dynamics curvature) is positive semi-definite and scaled like the problem,
-    so far from a solution, where the bilinear ``r × f`` terms make the exact
-    Hessian indefinite, it gives a descent direction without a guessed shift.
+    ``∇²L = H_gn + H_dyn``: ``H_gn`` (cost and reach curvature) is positive
+    semi-definite and scaled like the problem; ``H_dyn`` (costate-weighted
+    curvature of the bilinear ``r × f`` dynamics) makes ∇²L indefinite far from
+    a solution.  The matrix used is ``H_gn + θ H_dyn`` with the largest θ of
+    ``_THETAS`` that factorises: θ = 1 (Newton) near a solution, a descent
+    direction without a guessed shift elsewhere.
+
+    ``differentiable`` selects the plain-JAX factorisation (reverse-mode
+    differentiable, for the unrolled mode) over the LAPACK/blocked dispatch.
+
+    Returns:
+        differentiable: ``(factor, theta)`` with θ ∈ {0, 1} chosen;
+        otherwise ``((exact_factor, gauss_newton_factor), exact_ok)`` — the
+        caller picks the direction (see ``_step``).
     """
     pad = jnp.diag(jnp.where(var_mask, 0.0, 1.0))  # padding variables: unit diagonal
-    barrier = (der.jac_g.T * (lam / s)) @ der.jac_g
-    M_exact = der.hess_l + pad + barrier
-    M_gn = der.hess_gn + pad + barrier
-    # A relative 1e-10 on the diagonal keeps M_gn regular in directions the cost ignores (R = 0 cases).
-    M_gn = M_gn + 1e-10 * jnp.diag(jnp.abs(jnp.diag(M_gn)) + 1.0)
-    f_exact = _linalg.factor(M_exact)
-    exact = jnp.all(jnp.isfinite(f_exact.L))
-    f_gn = _linalg.factor(M_gn)
-    return jax.tree_util.tree_map(lambda a, b: jnp.where(exact, a, b), f_exact, f_gn), exact
+    barrier = (der.jac_g.T * (lam / s)[None, :]) @ der.jac_g
+    base = der.hess_gn + pad + barrier
+    # A relative 1e-10 on the diagonal keeps the θ = 0 matrix regular in directions
+    # the cost ignores (the R = 0 cases of Table III).
+    base = base + 1e-10 * jnp.diag(jnp.abs(jnp.diag(base)) + 1.0)
+    h_dyn = der.hess_l - der.hess_gn
+    if differentiable:
+        # Pick θ without differentiating the trial factorisations (a failed one is
+        # NaN, which would leak into the gradient through the selection), then
+        # factorise the chosen matrix once.
+        ok = jnp.all(jnp.isfinite(_linalg.cholesky(lax.stop_gradient(base + h_dyn)).L))
+        theta = jnp.where(ok, 1.0, 0.0).astype(s.dtype)
+        return _linalg.cholesky(base + theta * h_dyn), theta
+    f_exact = _linalg.factor(base + h_dyn)
+    f_gn = _linalg.factor(base)
+    return (f_exact, f_gn), jnp.all(jnp.isfinite(f_exact.L))
 
 
 class _State(NamedTuple):
@@ -526,6 +554,8 @@ def _masks(lay: Layout):
 
 
 _LINE_SEARCH_STEPS = 6
+# Below this primal infeasibility (scaled units) steps must decrease the barrier objective.
+_THETA_MIN = 1e-4
 
 
 def _max_step(v, dv):
@@ -550,42 +580,59 @@ def _step(state: _State, problem: Problem, lay: Layout, options: SolverOptions, 
         mu <= options.tol_complementarity)
 
     r_p = der.g + s
-    L, exact = _factor(der, s, lam, var_mask)
+    def direction(L, solve_linear):
+        def newton(r_c):
+            rhs = -der.grad_l - der.jac_g.T @ ((lam * r_p - r_c) / s)
+            dz = solve_linear(L, rhs)
+            ds = -r_p - der.jac_g @ dz
+            return dz, ds, (-r_c - lam * ds) / s
 
-    def newton(r_c):
-        rhs = -der.grad_l - der.jac_g.T @ ((lam * r_p - r_c) / s)
-        dz = _linalg.solve(L, rhs)
-        ds = -r_p - der.jac_g @ dz
-        return dz, ds, (-r_c - lam * ds) / s
+        # Mehrotra predictor-corrector.
+        dz_a, ds_a, dl_a = newton(s * lam)
+        ap, ad = _max_step(s, ds_a), _max_step(lam, dl_a)
+        mu_aff = jnp.sum(jnp.where(con_mask, (s + ap * ds_a) * (lam + ad * dl_a), 0.0)) / m
+        sigma = jnp.clip((mu_aff / mu) ** 3, 0.0, 1.0)
+        # Never aim below a tenth of the tolerance: slacks collapsing to 1e-20 would
+        # make λ/s overflow the Newton matrix (as IPOPT's μ_min).
+        mu_t = jnp.maximum(sigma * mu, 0.1 * options.tol_complementarity)
+        dz, ds, dl = newton(s * lam + ds_a * dl_a - mu_t)
+        # Fraction to the boundary τ = max(τ_min, 1 − μ): near the solution steps approach 1.
+        tau = jnp.maximum(options.step_fraction, 1.0 - mu)
+        ap, ad = jnp.minimum(tau * _max_step(s, ds), 1.0), jnp.minimum(tau * _max_step(lam, dl), 1.0)
+        return dz, ds, dl, ap, ad, mu_t
 
-    # Mehrotra predictor-corrector.
-    dz_a, ds_a, dl_a = newton(s * lam)
-    ap, ad = _max_step(s, ds_a), _max_step(lam, dl_a)
-    mu_aff = jnp.sum(jnp.where(con_mask, (s + ap * ds_a) * (lam + ad * dl_a), 0.0)) / m
-    sigma = jnp.clip((mu_aff / mu) ** 3, 0.0, 1.0)
-    dz, ds, dl = newton(s * lam + ds_a * dl_a - sigma * mu)
-    # Fraction to the boundary τ = max(τ_min, 1 − μ): near the solution steps approach 1.
-    tau = jnp.maximum(options.step_fraction, 1.0 - mu)
-    ap, ad = tau * _max_step(s, ds), tau * _max_step(lam, dl)
-    ap, ad = jnp.minimum(ap, 1.0), jnp.minimum(ad, 1.0)
+    if options.unrolled:
+        L, exact = _factor(der, s, lam, var_mask, differentiable=True)
+        dz, ds, dl, ap, ad, mu_t = direction(L, _linalg.cho_solve)
+    else:
+        (f_exact, f_gn), exact = _factor(der, s, lam, var_mask)
+        d_exact = direction(f_exact, _linalg.solve)
+        d_gn = direction(f_gn, _linalg.solve)
+        # The exact-Hessian direction can be positive definite only thanks to the barrier
+        # term and then runs straight into the bounds (step ≈ 0): take Gauss–Newton then.
+        exact = exact & (d_exact[3] >= jnp.minimum(0.5, d_gn[3]))
+        dz, ds, dl, ap, ad, mu_t = jax.tree_util.tree_map(lambda a, b: jnp.where(exact, a, b), d_exact, d_gn)
     lam_new = jnp.where(con_mask, lam + ad * dl, 0.0)
-    # Backtracking on the ℓ1 barrier merit φ = f − μ Σ log s + ν ‖g + s‖₁, with all
-    # candidate steps evaluated at once (fixed shapes; cheap next to the derivatives).
-    mu_t = sigma * mu
-    nu = jnp.maximum(1.0, 2.0 * jnp.max(jnp.where(con_mask, lam_new, 0.0)))
-
-    def merit(zz, ss):
+    # Step acceptance (a one-point filter, after IPOPT's): with θ = ‖g + s‖₁ the primal
+    # infeasibility and ψ = f − μ Σ log s the barrier objective, accept the longest of
+    # the candidate steps that reduces θ, or — once nearly feasible — passes an Armijo
+    # test on ψ.  An ℓ1 merit with its penalty above the (large) reach multipliers
+    # rejected good Newton steps near active reach constraints (Maratos effect).
+    def measures(zz, ss):
         gg = _constraints(zz, problem, lay)
-        barrier = jnp.sum(jnp.where(con_mask, jnp.log(jnp.where(con_mask, ss, 1.0)), 0.0))
-        return _cost(zz, problem, lay) - mu_t * barrier + nu * jnp.sum(jnp.where(con_mask, jnp.abs(gg + ss), 0.0))
+        theta = jnp.sum(jnp.where(con_mask, jnp.abs(gg + ss), 0.0))
+        psi = _cost(zz, problem, lay) - mu_t * jnp.sum(jnp.where(con_mask, jnp.log(jnp.where(con_mask, ss, 1.0)), 0.0))
+        return theta, psi
 
     alphas = ap * 0.5 ** jnp.arange(_LINE_SEARCH_STEPS, dtype=z.dtype)
-    phi = jax.vmap(lambda a: merit(z + a * dz, jnp.where(con_mask, s + a * ds, 1.0)))(alphas)
-    phi0 = der.f - mu_t * jnp.sum(jnp.where(con_mask, jnp.log(jnp.where(con_mask, s, 1.0)), 0.0)) + nu * jnp.sum(
-        jnp.where(con_mask, jnp.abs(r_p), 0.0))
-    slope = (der.grad_l - der.jac_g.T @ lam) @ dz - mu_t * jnp.sum(jnp.where(con_mask, ds / s, 0.0)) - nu * jnp.sum(
-        jnp.where(con_mask, jnp.abs(r_p), 0.0))
-    ok = phi <= phi0 + 1e-4 * alphas * jnp.minimum(slope, 0.0)
+    theta_a, psi_a = jax.vmap(lambda a: measures(z + a * dz, jnp.where(con_mask, s + a * ds, 1.0)))(alphas)
+    theta0 = jnp.sum(jnp.where(con_mask, jnp.abs(r_p), 0.0))
+    psi0 = der.f - mu_t * jnp.sum(jnp.where(con_mask, jnp.log(jnp.where(con_mask, s, 1.0)), 0.0))
+    slope = (der.grad_l - der.jac_g.T @ lam) @ dz - mu_t * jnp.sum(jnp.where(con_mask, ds / s, 0.0))
+    feasible = theta0 <= _THETA_MIN
+    armijo = psi_a <= psi0 + 1e-4 * alphas * jnp.minimum(slope, 0.0)
+    lenient = (theta_a <= (1 - 1e-5) * theta0) | (psi_a <= psi0 - 1e-5 * theta0)
+    ok = jnp.where(feasible & (slope < 0), armijo, lenient | armijo) & jnp.isfinite(psi_a)
     first = jnp.argmax(ok)
     ap = jnp.where(jnp.any(ok), alphas[first], alphas[-1])
     z_new = z + ap * dz
@@ -623,8 +670,12 @@ def _run(z0, problem, lay, options: SolverOptions) -> _State:
     state = _initial_state(z0, problem, lay)
     max_iter = options.max_iterations
     if options.unrolled:
-        state, _ = lax.scan(lambda st, _: (_step(st, problem, lay, options, max_iter), None), state, None,
-                            length=max_iter + 1)
+        # lax.cond, not a masked update, skips finished iterations: their
+        # (unused) derivatives may be non-finite and would poison the gradient.
+        def body(st, _):
+            return lax.cond(st.done, lambda x: x, lambda x: _step(x, problem, lay, options, max_iter), st), None
+
+        state, _ = lax.scan(body, state, None, length=max_iter + 1)
         return state
     return lax.while_loop(lambda st: ~st.done, lambda st: _step(st, problem, lay, options, max_iter), state)
 
@@ -646,8 +697,8 @@ def _bwd(options, res, cot):
     z, s, lam = state.z, state.s, state.lam
     var_mask, _ = _masks(lay)
     der = _derivatives(z, lam, problem, lay)
-    L, _ = _factor(der, s, lam, var_mask)
-    w = _linalg.solve(L, jnp.where(var_mask, cot.z, 0.0))
+    (f_exact, _), _ = _factor(der, s, lam, var_mask)
+    w = _linalg.solve(f_exact, jnp.where(var_mask, cot.z, 0.0))
     D = lam / s
     jac_g = der.jac_g
     S = lay.slot_stage.shape[0]
