@@ -45,6 +45,13 @@ from jaxmpc._references import desired_trajectory as desired_trajectory
 from jaxmpc._references import reference_inputs as reference_inputs
 from jaxmpc._scenarios import Perturbation as Perturbation
 from jaxmpc._scenarios import scenario_problem as scenario_problem
+from jaxmpc._solver import Guess as Guess
+from jaxmpc._solver import Solution as Solution
+from jaxmpc._solver import SolverOptions as SolverOptions
+from jaxmpc._solver import Status as Status
+from jaxmpc._solver import required_sizes as required_sizes
+from jaxmpc._solver import solve as solve
+from jaxmpc._solver import solve_problem as solve_problem
 from jaxmpc._simulator import DivisionResult as DivisionResult
 from jaxmpc._simulator import TruthState as TruthState
 from jaxmpc._simulator import apply_push as apply_push

@@ -50,18 +50,72 @@ def _cmd_problem(args) -> int:
     return 0
 
 
+def _add_solve(sub) -> None:
+    p = sub.add_parser("solve", help="solve a problem file (ours or the reference layout)")
+    p.add_argument("file", help="problem .npz")
+    p.add_argument("--out", default=None, help="write the problem with its solution (sol_* keys) here")
+    p.add_argument("--max-iterations", type=int, default=50)
+    p.add_argument("--verbose", action="store_true", help="print every iteration")
+
+
+def _cmd_solve(args) -> int:
+    import time
+
+    import jax
+    import numpy as np
+
+    from jaxmpc._exchange import load_problem, save_problem
+    from jaxmpc._solver import SolverOptions, Status, _solve_jit, required_sizes
+
+    f = load_problem(args.file)
+    slots, holds = required_sizes(f.problem)
+    options = SolverOptions(max_iterations=args.max_iterations, max_slots=slots, max_footholds=holds,
+                            verbose=args.verbose)
+    fn = _solve_jit  # shared with jaxmpc.solve_problem: one compilation per layout
+    t0 = time.perf_counter()
+    sol = jax.block_until_ready(fn(f.problem, options=options))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(20):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(f.problem, options=options))
+        times.append(time.perf_counter() - t0)
+    status = Status(int(sol.status))
+    print(f"objective        {float(sol.objective):.10g}")
+    if f.solution is not None and "obj" in f.solution:
+        ref = float(f.solution["obj"])
+        print(f"file's sol_obj   {ref:.10g}  (relative difference {abs(float(sol.objective) - ref) / abs(ref):.2e})")
+    print(f"iterations       {int(sol.iterations)}")
+    print(f"status           {status.name}: {status.message}")
+    print(f"max violation    {float(sol.violation):.3e}  (SI units)")
+    print(f"stationarity     {float(sol.stationarity):.3e}")
+    print(f"complementarity  {float(sol.complementarity):.3e}")
+    print(f"solve time       {np.median(times) * 1e3:.3f} ms median of 20 (compile {compile_s:.1f} s)")
+    if args.out:
+        meta = dict(f.meta)
+        meta.pop("format", None)
+        save_problem(args.out, f.problem, meta=meta, solution={
+            "X": sol.X, "U": sol.U, "obj": sol.objective, "iters": sol.iterations,
+            "max_violation": sol.violation, "stationarity": sol.stationarity,
+            "complementarity": sol.complementarity, "status": sol.status,
+            "friction_multiplier": sol.friction_multiplier, "reach_multiplier": sol.reach_multiplier})
+        print(f"wrote {args.out}")
+    return 0 if status == Status.SUCCESS else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the ``jaxmpc`` command line."""
     parser = argparse.ArgumentParser(prog="jaxmpc", description=__doc__.splitlines()[0])
     parser.add_argument("--float32", action="store_true", help="compute in float32 (default float64)")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_problem(sub)
+    _add_solve(sub)
     args = parser.parse_args(argv)
     import jax
 
     jax.config.update("jax_enable_x64", not args.float32)
     try:
-        return {"problem": _cmd_problem}[args.command](args)
+        return {"problem": _cmd_problem, "solve": _cmd_solve}[args.command](args)
     except ValueError as err:
         print(f"jaxmpc {args.command}: error: {err}", file=sys.stderr)
         return 2

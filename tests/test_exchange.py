@@ -105,3 +105,15 @@ def test_console_script(tmp_path):
     assert res.returncode == 0, res.stderr
     assert "T=12" in res.stdout
     assert jaxmpc.load_problem(out).problem.dt.shape == (12,)
+
+
+def test_cli_solve_reference(tmp_path, capsys):
+    from conftest import REFERENCE_DIR
+
+    out = tmp_path / "sol.npz"
+    assert main(["solve", str(REFERENCE_DIR / "trot_v0.5_N2_K4.npz"), "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "SUCCESS" in text and "relative difference" in text
+    f = jaxmpc.load_problem(out)
+    np.testing.assert_allclose(float(f.solution["obj"]), 17.838173489409222, rtol=1e-6)
+    assert f.solution["X"].shape == (9, 12) and int(f.solution["status"]) == 0

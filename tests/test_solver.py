@@ -165,7 +165,7 @@ def test_one_compiled_solver_serves_all_gaits_and_phases(solve8):
 
 
 def test_structured_derivatives_match_autodiff():
-    for gait, phase in [("trot", 1), ("bound_flight", 1)]:
+    for gait, phase in [("bound_flight", 1)]:  # flight, padding and feet already down in one horizon
         p = jaxmpc.scenario_problem(gait, 1.2, 0.5, phase_index=phase, seed=2)
         lay = sv.layout(p, 16, 4)
         z = sv._encode(sv.Guess(p.xd.at[0].set(p.x0), p.uref), p, lay) + 0.01

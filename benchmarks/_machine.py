@@ -1,0 +1,128 @@
+"""Machine and library description, and a matmul estimate of floating-point peak.
+
+Every benchmark prints these (SPEC §11): CPU model and cores, thread settings,
+library versions, JAX backend and whether float64 is enabled.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import sys
+import time
+
+__all__ = ["machine_info", "peak_gflops"]
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def _cpu_flags() -> list[str]:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.lower().startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    return sorted(f for f in flags if f.startswith(("avx", "fma", "amx")))
+    except OSError:
+        pass
+    return []
+
+
+def _mem_total_gib() -> float | None:
+    try:
+        with open("/proc/meminfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.startswith("MemTotal:"):
+                    return round(int(line.split()[1]) / 2**20, 1)
+    except OSError:
+        pass
+    return None
+
+
+def _version(module: str) -> str | None:
+    try:
+        mod = __import__(module)
+    except Exception:  # noqa: BLE001  (an optional library may fail in any way)
+        return None
+    return getattr(mod, "__version__", "?")
+
+
+def machine_info() -> dict:
+    """Describe the machine, the thread settings and the library versions.
+
+    Returns:
+        A flat dict of strings/numbers: ``cpu_model``, ``cpu_flags``, ``cores``
+        (logical CPUs), ``cores_usable`` (this process's affinity), ``mem_gib``,
+        ``load_avg``, ``python``, ``platform``, versions of ``jax``, ``jaxlib``,
+        ``numpy``, ``scipy``, ``casadi`` (``None`` if missing), ``jax_backend``,
+        ``jax_devices``, ``x64`` and the thread-related environment variables.
+    """
+    import jax
+
+    info = {
+        "cpu_model": _cpu_model(),
+        "cpu_flags": " ".join(_cpu_flags()),
+        "cores": os.cpu_count(),
+        "cores_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "mem_gib": _mem_total_gib(),
+        "load_avg": " ".join(f"{x:.2f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+    }
+    for mod in ("jax", "jaxlib", "numpy", "scipy", "casadi"):
+        info[mod] = _version(mod)
+    try:
+        import jaxmpc
+
+        info["jaxmpc"] = jaxmpc.__version__
+    except Exception:  # noqa: BLE001
+        info["jaxmpc"] = None
+    info["jax_backend"] = jax.default_backend()
+    info["jax_devices"] = ", ".join(str(d) for d in jax.devices())
+    info["x64"] = bool(jax.config.jax_enable_x64)
+    for var in ("XLA_FLAGS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        info[var] = os.environ.get(var)
+    return info
+
+
+def peak_gflops(dtype, n: int = 2048, repeats: int = 5) -> float:
+    """Estimate floating-point peak from a large jitted matmul (best of ``repeats``).
+
+    Args:
+        dtype: e.g. ``jnp.float64`` or ``"float32"`` (float64 is measured with
+            x64 switched on for the call, whatever the global setting).
+        n: matrix size (``2 n³`` flops per product).
+        repeats: timed products after one warm-up.
+
+    Returns:
+        GFLOP/s of the fastest product.
+    """
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    dtype = np.dtype(dtype)
+    with jax.enable_x64(dtype.itemsize == 8 or bool(jax.config.jax_enable_x64)):
+        rng = np.random.default_rng(0)
+        a = jnp.asarray(rng.standard_normal((n, n)), dtype)
+        b = jnp.asarray(rng.standard_normal((n, n)), dtype)
+        if a.dtype != dtype:
+            raise RuntimeError(f"could not create {dtype} arrays (got {a.dtype})")
+        mm = jax.jit(jnp.matmul)
+        mm(a, b).block_until_ready()
+        times = []
+        for _ in range(max(1, repeats)):
+            t0 = time.perf_counter()
+            mm(a, b).block_until_ready()
+            times.append(time.perf_counter() - t0)
+    best = min(times)
+    return 2.0 * n**3 / best / 1e9
