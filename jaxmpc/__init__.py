@@ -9,6 +9,21 @@ docstrings are the paper's; modelling choices it leaves open are fixed in
 from importlib.metadata import PackageNotFoundError as _PackageNotFoundError
 from importlib.metadata import version as _version
 
+from jaxmpc._closed_loop import Commands as Commands
+from jaxmpc._closed_loop import LoopConfig as LoopConfig
+from jaxmpc._closed_loop import Pushes as Pushes
+from jaxmpc._closed_loop import Rollout as Rollout
+from jaxmpc._closed_loop import RolloutStats as RolloutStats
+from jaxmpc._closed_loop import Scenario as Scenario
+from jaxmpc._closed_loop import closed_loop as closed_loop
+from jaxmpc._closed_loop import constant_commands as constant_commands
+from jaxmpc._closed_loop import make_pushes as make_pushes
+from jaxmpc._closed_loop import ramp_commands as ramp_commands
+from jaxmpc._closed_loop import simulate as simulate
+from jaxmpc._closed_loop import simulate_batch as simulate_batch
+from jaxmpc._closed_loop import stack_scenarios as stack_scenarios
+from jaxmpc._closed_loop import standing_start as standing_start
+from jaxmpc._closed_loop import summary as summary
 from jaxmpc._exchange import FORMAT_VERSION as FORMAT_VERSION
 from jaxmpc._exchange import ProblemFile as ProblemFile
 from jaxmpc._exchange import load_problem as load_problem

@@ -103,6 +103,78 @@ def _cmd_solve(args) -> int:
     return 0 if status == Status.SUCCESS else 1
 
 
+def _add_run(sub) -> None:
+    p = sub.add_parser("run", help="closed-loop PR-MPC run: summary table, summary.json, plots and a GIF")
+    p.add_argument("--gait", default="trot", help="gait name, e.g. trot, bound, rotary_gallop")
+    p.add_argument("--speed", type=float, default=1.0, help="commanded forward speed, m/s")
+    p.add_argument("--yaw-rate", type=float, default=0.0, help="commanded yaw rate, rad/s")
+    p.add_argument("--duration", type=float, default=5.0, help="simulated time, s")
+    p.add_argument("--push", action="append", default=[], metavar="T:JX,JY,JZ",
+                   help="impulse (N s) at the first phase start at or after time T (s); repeatable")
+    p.add_argument("--out", default="out", help="output folder")
+    p.add_argument("--no-gif", action="store_true", help="skip the animation")
+
+
+def _parse_push(text: str):
+    try:
+        t, j = text.split(":")
+        impulse = [float(v) for v in j.split(",")]
+        if len(impulse) != 3:
+            raise ValueError
+        return float(t), impulse
+    except ValueError:
+        raise ValueError(f"--push must look like T:JX,JY,JZ (e.g. 2.0:-23.1,8.25,0), got {text!r}") from None
+
+
+def _cmd_run(args) -> int:
+    import json
+    import math
+    import os
+
+    from jaxmpc._closed_loop import LoopConfig, make_pushes, simulate, standing_start, summary
+    from jaxmpc._gaits import get_gait
+    from jaxmpc._plots import animate_rollout, plot_footfalls, plot_states
+
+    gait = get_gait(args.gait)
+    if not math.isfinite(args.duration) or args.duration <= 0:
+        raise ValueError(f"--duration must be positive, got {args.duration}")
+    pushes = [_parse_push(p) for p in args.push]
+    scenario = standing_start(gait, args.speed, yaw_rate=args.yaw_rate,
+                              pushes=make_pushes([t for t, _ in pushes], [j for _, j in pushes]) if pushes else None)
+    config = LoopConfig(n_phases=gait.n_phases, divisions=4, duration=args.duration)
+    print(f"jaxmpc run: {gait.name} at {args.speed} m/s, yaw rate {args.yaw_rate} rad/s, {args.duration} s "
+          f"(compiling, then simulating) ...", flush=True)
+    rollout = simulate(scenario, config, timing="per_solve")
+    s = summary(rollout)
+    os.makedirs(args.out, exist_ok=True)
+
+    def plain(v):
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        try:
+            return float(v) if not isinstance(v, bool) else v
+        except (TypeError, ValueError):
+            return str(v)
+
+    s = plain(s)
+    with open(os.path.join(args.out, "summary.json"), "w") as fh:
+        json.dump(s, fh, indent=2, sort_keys=True)
+    width = max(len(k) for k in s)
+    for key in sorted(s):
+        value = s[key]
+        if isinstance(value, dict):
+            value = ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in value.items())
+        elif isinstance(value, float):
+            value = f"{value:.4g}"
+        print(f"  {key:<{width}}  {value}")
+    plot_states(rollout, os.path.join(args.out, "states.png"), title=f"{gait.name} at {args.speed} m/s")
+    plot_footfalls({gait.name: rollout}, os.path.join(args.out, "footfalls.png"))
+    if not args.no_gif:
+        animate_rollout(rollout, os.path.join(args.out, "animation.gif"), stride=5)
+    print(f"wrote {args.out}/summary.json, states.png, footfalls.png" + ("" if args.no_gif else ", animation.gif"))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the ``jaxmpc`` command line."""
     parser = argparse.ArgumentParser(prog="jaxmpc", description=__doc__.splitlines()[0])
@@ -110,12 +182,13 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     _add_problem(sub)
     _add_solve(sub)
+    _add_run(sub)
     args = parser.parse_args(argv)
     import jax
 
     jax.config.update("jax_enable_x64", not args.float32)
     try:
-        return {"problem": _cmd_problem, "solve": _cmd_solve}[args.command](args)
+        return {"problem": _cmd_problem, "solve": _cmd_solve, "run": _cmd_run}[args.command](args)
     except ValueError as err:
         print(f"jaxmpc {args.command}: error: {err}", file=sys.stderr)
         return 2

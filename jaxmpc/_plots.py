@@ -1,0 +1,308 @@
+"""Plots of closed-loop rollouts: states, footfalls (paper Fig. 5) and a GIF of the body.
+
+Every function takes a :class:`~jaxmpc._closed_loop.Rollout` simulated with
+``log="full"`` (``index=`` picks one member of a batched rollout) and writes
+one file.  Figures are built on :class:`matplotlib.figure.Figure` with the
+Agg canvas directly: no pyplot, no backend switch, no global state.
+
+Conventions as in the library (SPEC §1): SI units, world frame x forward,
+y left, z up; Euler angles Z-Y-X ``(roll, pitch, yaw)``; legs FR, FL, HR, HL.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Mapping, Sequence
+
+import numpy as np
+from matplotlib.animation import FuncAnimation, PillowWriter
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from jaxmpc._params import Params
+
+__all__ = ["plot_states", "plot_footfalls", "animate_rollout"]
+
+LEGS = ("FR", "FL", "HR", "HL")
+_LEG_COLORS = ("tab:red", "tab:blue", "tab:orange", "tab:green")
+
+
+def _figure(**kwargs) -> Figure:
+    fig = Figure(**kwargs)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _member(tree, index):
+    """One rollout of a (possibly batched) rollout, as numpy arrays."""
+    import jax
+
+    batched = np.ndim(tree.stats.fallen) > 0
+    if batched and index is None:
+        raise ValueError("a batched rollout needs index= to pick one member")
+    if not batched and index is not None:
+        raise ValueError("index= is only for batched rollouts")
+    pick = (lambda x: np.asarray(x)[index]) if batched else np.asarray
+    return jax.tree_util.tree_map(pick, tree._replace(wall_seconds=None, solve_seconds=None))
+
+
+def _log(rollout, index):
+    r = _member(rollout, index)
+    if r.log is None:
+        raise ValueError("plots need a rollout simulated with LoopConfig(log='full')")
+    return r
+
+
+def _quat_to_rot(q):
+    w, x, y, z = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def _euler(q):
+    R = _quat_to_rot(q)
+    roll = np.arctan2(R[..., 2, 1], R[..., 2, 2])
+    pitch = np.arctan2(-R[..., 2, 0], np.hypot(R[..., 0, 0], R[..., 1, 0]))
+    yaw = np.arctan2(R[..., 1, 0], R[..., 0, 0])
+    return np.stack([roll, pitch, yaw], -1)
+
+
+def _trajectory(r):
+    """Time series at t = 0 and every division end while running."""
+    log = r.log
+    run = np.asarray(log.running)
+    K = log.division_time.shape[1]
+    keep = np.repeat(run, K)
+    t = np.concatenate([[0.0], log.division_time.reshape(-1)[keep]])
+    p = np.concatenate([r.initial.p[None], log.states.p.reshape(-1, 3)[keep]])
+    v = np.concatenate([r.initial.v[None], log.states.v.reshape(-1, 3)[keep]])
+    q = np.concatenate([r.initial.q[None], log.states.q.reshape(-1, 4)[keep]])
+    v_d = np.concatenate([log.desired_velocity[:1, 0], log.desired_velocity.reshape(-1, 3)[keep]])
+    euler = _euler(q)
+    euler[:, 2] = np.unwrap(euler[:, 2])
+    return t, p, v, euler, v_d
+
+
+def plot_states(rollout, path, *, index=None, params: Params | None = None, title: str | None = None) -> str:
+    """Position, velocity, roll/pitch and yaw against time, with the desired values.
+
+    The desired position integrates the desired velocity from the initial
+    CoM (x, y) and holds z0; roll and pitch are desired zero; the desired yaw
+    is the solve's ψ_d,0 at each phase start.
+
+    Args:
+        rollout: a full-log :class:`~jaxmpc._closed_loop.Rollout`.
+        path: output image file (format from the extension, e.g. ``.png``).
+        index: member of a batched rollout.
+        params: parameters for z0 (default Table II).
+        title: figure title.
+
+    Returns:
+        ``path``.
+    """
+    r = _log(rollout, index)
+    z0 = float((Params() if params is None else params).z0)
+    t, p, v, euler, v_d = _trajectory(r)
+    dt = np.diff(t, prepend=t[0])
+    p_d = p[0, :2] + np.cumsum(v_d[:, :2] * dt[:, None], axis=0)
+    run = np.asarray(r.log.running)
+    t_ph = np.asarray(r.log.time)[run]
+    yaw_d = np.asarray(r.log.yaw_desired)[run]
+
+    fig = _figure(figsize=(11, 8), layout="constrained")
+    axes = fig.subplots(3, 2, sharex=True)
+    labels = ("x", "y", "z")
+    for k, c in enumerate(("tab:blue", "tab:orange", "tab:green")):
+        axes[0, 0].plot(t, p[:, k], color=c, label=f"{labels[k]}")
+        desired = p_d[:, k] if k < 2 else np.full_like(t, z0)
+        axes[0, 0].plot(t, desired, color=c, ls="--", lw=0.9)
+        axes[0, 1].plot(t, v[:, k], color=c, label=f"v{labels[k]}")
+        axes[0, 1].plot(t, v_d[:, k], color=c, ls="--", lw=0.9)
+    axes[0, 0].set_ylabel("position (m)")
+    axes[0, 1].set_ylabel("velocity (m/s)")
+    speed = np.hypot(v[:, 0], v[:, 1])
+    axes[1, 0].plot(t, speed, label="‖v_xy‖")
+    axes[1, 0].plot(t, np.hypot(v_d[:, 0], v_d[:, 1]), ls="--", label="desired")
+    axes[1, 0].set_ylabel("speed (m/s)")
+    axes[1, 1].plot(t, p[:, 2], label="z")
+    axes[1, 1].axhline(z0, ls="--", color="k", lw=0.8, label="z0")
+    axes[1, 1].set_ylabel("height (m)")
+    axes[2, 0].plot(t, euler[:, 0], label="roll")
+    axes[2, 0].plot(t, euler[:, 1], label="pitch")
+    axes[2, 0].axhline(0.0, ls="--", color="k", lw=0.8)
+    axes[2, 0].set_ylabel("angle (rad)")
+    axes[2, 1].plot(t, euler[:, 2], label="yaw")
+    axes[2, 1].step(t_ph, yaw_d, where="post", ls="--", label="desired yaw ψ_d,0")
+    axes[2, 1].set_ylabel("yaw (rad)")
+    for ax in axes.flat:
+        ax.grid(True, lw=0.3)
+        ax.legend(fontsize=7, loc="best")
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
+    if bool(r.stats.fallen):
+        for ax in axes.flat:
+            ax.axvline(float(r.stats.fall_time), color="r", lw=1.0)
+    if title:
+        fig.suptitle(title)
+    fig.savefig(path, dpi=100)
+    return os.fspath(path)
+
+
+def _touchdowns(r):
+    """(leg, x, y) of every touchdown while running, relative to the CoM in the heading frame."""
+    log = r.log
+    contact = np.asarray(log.contact, dtype=bool)
+    run = np.asarray(log.running, dtype=bool)
+    prev = np.concatenate([np.zeros((1, 4), bool), contact[:-1]])
+    out = []
+    for n in np.flatnonzero(run):
+        com = np.asarray(log.measured[n, :3])
+        yaw = float(log.measured[n, 5])
+        c, s = np.cos(yaw), np.sin(yaw)
+        for j in range(4):
+            if contact[n, j] and not prev[n, j]:
+                d = np.asarray(log.footholds[n, j, :2]) - com[:2]
+                out.append((j, c * d[0] + s * d[1], -s * d[0] + c * d[1]))
+    return out
+
+
+def plot_footfalls(rollouts, path, *, labels: Sequence[str] | None = None, params: Params | None = None,
+                   index=None) -> str:
+    """Footholds relative to the CoM at touchdown, per gait (paper Fig. 5).
+
+    Args:
+        rollouts: one full-log rollout, a sequence of them, or a mapping
+            ``label -> rollout`` (one panel each).  A batched rollout gives
+            one panel per member (or only ``index``).
+        path: output image file.
+        labels: panel titles for a sequence.
+        params: body geometry for the hip markers (default Table II).
+        index: member of a batched rollout.
+
+    Returns:
+        ``path``.
+    """
+    if isinstance(rollouts, Mapping):
+        labels, items = list(rollouts.keys()), [(r, index) for r in rollouts.values()]
+    elif isinstance(rollouts, (list, tuple)):
+        items = [(r, index) for r in rollouts]
+    elif np.ndim(rollouts.stats.fallen) > 0 and index is None:
+        items = [(rollouts, b) for b in range(np.shape(rollouts.stats.fallen)[0])]
+    else:
+        items = [(rollouts, index)]
+    if labels is None:
+        labels = [f"rollout {k}" for k in range(len(items))]
+    if len(labels) != len(items):
+        raise ValueError(f"got {len(labels)} labels for {len(items)} rollouts")
+    params = Params() if params is None else params
+    hx, hy = float(params.body_length) / 2, float(params.body_width) / 2
+    hips = np.array([[hx, -hy], [hx, hy], [-hx, -hy], [-hx, hy]])
+
+    fig = _figure(figsize=(4.2 * len(items), 4.2), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(items), squeeze=False)[0])
+    for ax, (r, idx), label in zip(axes, items, labels):
+        m = _log(r, idx)
+        points = _touchdowns(m)
+        for j in range(4):
+            pts = np.array([(x, y) for leg, x, y in points if leg == j]).reshape(-1, 2)
+            ax.scatter(pts[:, 0], pts[:, 1], s=10, alpha=0.6, color=_LEG_COLORS[j], label=LEGS[j])
+        ax.scatter(hips[:, 0], hips[:, 1], marker="x", color="k", s=40, label="hips")
+        ax.plot([hx, hx, -hx, -hx, hx], [hy, -hy, -hy, hy, hy], color="k", lw=0.6)
+        ax.scatter([0.0], [0.0], marker="+", color="k", s=60)
+        ax.set_aspect("equal")
+        ax.set_xlabel("forward (m)")
+        ax.set_ylabel("left (m)")
+        ax.set_title(label)
+        ax.grid(True, lw=0.3)
+        ax.legend(fontsize=7, loc="upper right")
+    fig.savefig(path, dpi=100)
+    return os.fspath(path)
+
+
+def _box_edges(p, R, length, width, height):
+    sx, sy, sz = length / 2, width / 2, height / 2
+    corners = np.array([[x, y, z] for x in (-sx, sx) for y in (-sy, sy) for z in (-sz, sz)])
+    world = p[None, :] + corners @ R.T
+    edges = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
+    return world, edges
+
+
+def animate_rollout(rollout, path, *, index=None, params: Params | None = None, fps: int = 20, stride: int = 1,
+                    force_scale: float | None = None, body_height: float = 0.1, dpi: int = 60) -> str:
+    """A GIF of the body (box), legs, stance feet and force arrows, one frame per division.
+
+    Args:
+        rollout: a full-log rollout.
+        path: output ``.gif`` file (written with Pillow).
+        index: member of a batched rollout.
+        params: body geometry (default Table II).
+        fps: frames per second of the GIF.
+        stride: keep every ``stride``-th division.
+        force_scale: arrow length per newton, m/N (default: 0.3 m for the
+            body weight).
+        body_height: drawn thickness of the box, m.
+        dpi: resolution.
+
+    Returns:
+        ``path``.
+    """
+    if not isinstance(stride, (int, np.integer)) or stride < 1:
+        raise ValueError(f"stride must be a positive integer, got {stride!r}")
+    r = _log(rollout, index)
+    params = Params() if params is None else params
+    length, width = float(params.body_length), float(params.body_width)
+    if force_scale is None:
+        force_scale = 0.3 / (float(params.mass) * float(np.linalg.norm(params.gravity)))
+    hx, hy = length / 2, width / 2
+    hips_b = np.array([[hx, -hy, 0.0], [hx, hy, 0.0], [-hx, -hy, 0.0], [-hx, hy, 0.0]])
+    log = r.log
+    run = np.asarray(log.running)
+    K = log.division_time.shape[1]
+    frames = []
+    for n in np.flatnonzero(run):
+        for k in range(K):
+            frames.append((n, k))
+    frames = frames[::stride] or [(0, 0)]
+
+    import mpl_toolkits.mplot3d  # noqa: F401  (registers the 3d projection)
+
+    fig = _figure(figsize=(6, 4.5))
+    ax = fig.add_subplot(projection="3d")
+
+    def draw(i):
+        n, k = frames[i]
+        ax.cla()
+        p = np.asarray(log.states.p[n, k])
+        R = _quat_to_rot(log.states.q[n, k])
+        world, edges = _box_edges(p, R, length, width, body_height)
+        for a, b in edges:
+            ax.plot(*zip(world[a], world[b]), color="k", lw=1.2)
+        hips = p[None, :] + hips_b @ R.T
+        contact = np.asarray(log.contact[n], dtype=bool)
+        feet = np.asarray(log.footholds[n])
+        forces = np.asarray(log.forces[n, k])
+        for j in range(4):
+            if contact[j]:
+                ax.plot(*zip(hips[j], feet[j]), color=_LEG_COLORS[j], lw=2)
+                ax.scatter(*feet[j], color=_LEG_COLORS[j], s=15)
+                f = forces[j] * force_scale
+                ax.quiver(*feet[j], *f, color="m", lw=1.5, arrow_length_ratio=0.2)
+            else:
+                ax.plot(*zip(hips[j], hips[j] - np.array([0.0, 0.0, 0.2])), color=_LEG_COLORS[j], lw=1, ls=":")
+        span = 0.7
+        ax.set_xlim(p[0] - span, p[0] + span)
+        ax.set_ylim(p[1] - span, p[1] + span)
+        ax.set_zlim(0.0, 2 * span * 0.75)
+        ax.set_box_aspect((1, 1, 0.75))
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.set_zlabel("z (m)")
+        ax.set_title(f"t = {float(log.division_time[n, k]):.3f} s")
+        return ()
+
+    anim = FuncAnimation(fig, draw, frames=len(frames), blit=False, cache_frame_data=False)
+    anim.save(path, writer=PillowWriter(fps=fps), dpi=dpi)
+    return os.fspath(path)

@@ -1,0 +1,317 @@
+"""Tests of the closed loop (paper Sec. IV-A; SPEC §2, §8).
+
+Every single rollout here uses one configuration and one set of array shapes
+(two command knots, one push slot), so the compiled loop is shared by all of
+them (and by tests/test_plots.py when run in the same session); the batch and
+the gradient each compile once more.
+
+Tolerances:
+    SPEED_TOL: the brief's bound on mean |speed error| after the first
+        second of a 1 m/s trot (an independent implementation of the SPEC
+        gets ~0.002 m/s; this one ~0.001).
+    PUSH_SPEED_TOL: 1.5 s after the paper's push the trot is back within
+        this of its command at the phase starts (measured: ~0.01 m/s).
+    BATCH_TOL: the brief's bound for batch vs single rollouts in float64,
+        relative and absolute (vmap only reorders reductions: states agree
+        to ~1e-14, forces of ~200 N to ~1e-13 N).  Round-off can move a
+        solver stopping test across its tolerance, so a member may take a
+        different number of iterations to the same solution (seen: 7 vs 9,
+        plans equal to 2e-13 N); iteration counts are therefore compared
+        only loosely, and the plans after such a solve still agree to
+        ~3e-9 N (relative 1e-11).
+    GRAD_RTOL: the brief's 10% between the implicit-VJP gradient and
+        central differences (the solves converge quadratically, far below
+        their 1e-6 stopping tolerance, so the differences are not limited
+        by them).
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from helpers import central_difference, tree_allclose
+from jaxmpc._closed_loop import (
+    LoopConfig,
+    Rollout,
+    closed_loop,
+    make_pushes,
+    ramp_commands,
+    resolve_config,
+    simulate,
+    simulate_batch,
+    stack_scenarios,
+    standing_start,
+    summary,
+    _closed_loop_jit,
+    _initial_guess,
+    _interp,
+    _reference_plan,
+    _shift,
+    _stages_in_first_phase,
+)
+from jaxmpc._gaits import gait_table, horizon
+from jaxmpc._problem import build_problem
+from jaxmpc._params import Params, Weights
+from jaxmpc._simulator import TruthState
+from jaxmpc._solver import Guess
+
+SPEED_TOL = 0.05
+PUSH_SPEED_TOL = 0.05
+YAW_TOL = 0.1  # rad: a turning trot lags its desired yaw by a few degrees (measured: ~0.02)
+BATCH_TOL = 1e-9
+GRAD_RTOL = 0.10
+
+PAPER_PUSH = (-23.1, 8.25, 0.0)  # N s, Sec. IV-C
+CONFIG = LoopConfig(duration=3.0)  # trot, N = 2, K = 4, seed D, full logs
+# Solver statistics that round-off may change without changing the solution (see BATCH_TOL).
+ITERATION_LEAVES = ("iterations", "iterations_sq", "max_iterations")
+
+
+def _scenario(speed, *, push_time=np.inf, push=(0.0, 0.0, 0.0), ramp_to=None, yaw_rate=0.0, truth=None):
+    """A trot scenario with two command knots (ramp over 1–2 s) and one push slot (one compiled shape)."""
+    end = speed if ramp_to is None else ramp_to
+    commands = ramp_commands([1.0, 2.0], [[speed, 0.0, 0.0], [end, 0.0, yaw_rate]])
+    return standing_start("trot", speed, truth, pushes=make_pushes([push_time], [push]), commands=commands)
+
+
+def _phase_start_speed(rollout: Rollout, after: float):
+    log = rollout.log
+    t = np.asarray(log.time)
+    keep = np.asarray(log.running) & (t >= after)
+    return np.asarray(log.measured)[keep, 6]
+
+
+@pytest.fixture(scope="module")
+def trot():
+    return simulate(_scenario(1.0), CONFIG)
+
+
+@pytest.fixture(scope="module")
+def pushed():
+    return simulate(_scenario(0.5, push_time=1.0, push=PAPER_PUSH), CONFIG)
+
+
+@pytest.fixture(scope="module")
+def batch_scenarios():
+    heavy = dataclasses.replace(Params(), mass=36.0)  # truth 9% heavier than the model
+    return [
+        _scenario(0.5, push_time=1.25, push=PAPER_PUSH, ramp_to=0.8),  # pushed in the other phase
+        _scenario(0.5, push_time=1.0, push=(10.0, 0.0, 0.0), yaw_rate=0.5, truth=heavy),  # turning
+        _scenario(0.5, push_time=1.0, push=(0.0, 400.0, 0.0)),  # 12 m/s sideways: falls
+    ]
+
+
+@pytest.fixture(scope="module")
+def batch(batch_scenarios):
+    return simulate_batch(stack_scenarios(batch_scenarios), CONFIG)
+
+
+# ----------------------------------------------------------------------------
+
+
+def test_trot_tracks_speed(trot):
+    s = summary(trot)
+    assert not s["fallen"]
+    assert s["time"] == pytest.approx(CONFIG.duration)
+    assert s["solves"] == 12  # 3 s of 0.25 s phases
+    assert s["mean_speed_error"] <= SPEED_TOL
+    assert s["mean_velocity_error"] <= SPEED_TOL
+    assert s["failures"] <= 1
+    # SPEC §3: the trot settles nose-down (positive pitch), not level.
+    assert 0.0 < np.mean(np.asarray(trot.log.measured)[4:, 4]) < 0.25
+    assert np.all(np.isfinite(np.asarray(trot.log.states.p)))
+
+
+def test_log_is_consistent(trot):
+    log = trot.log
+    K = CONFIG.divisions
+    t = np.asarray(log.time)
+    assert np.allclose(t, 0.25 * np.arange(12))
+    assert np.allclose(np.asarray(log.division_time)[:, -1], t + 0.25)
+    # Feet touching down take the plan's foothold p̂_0 + r̂_0 (z = 0); others keep theirs.
+    X, U = np.asarray(log.plan_X), np.asarray(log.plan_U)
+    planned = X[:, None, 0, :3] + U[:, 0].reshape(-1, 4, 2, 3)[:, :, 0, :]
+    contact = np.asarray(log.contact)
+    feet = np.asarray(log.footholds)
+    assert np.allclose(feet[contact][:, 2], 0.0)
+    assert np.allclose(feet[contact][:, :2], planned[contact][:, :2])
+    # Stance footholds stay world-fixed: the applied forces act on the planned feet only.
+    forces = np.asarray(log.forces)
+    assert np.all(forces[~np.repeat(contact[:, None], K, axis=1)] == 0.0)
+    # Trot phases alternate the diagonal pairs.
+    assert np.array_equal(contact[0], [True, False, False, True])
+    assert np.array_equal(contact[1], [False, True, True, False])
+
+
+def test_push_recovers(pushed):
+    s = summary(pushed)
+    log = pushed.log
+    assert not s["fallen"]
+    k = int(np.flatnonzero(np.asarray(log.time) == 1.0)[0])
+    assert np.allclose(np.asarray(log.push)[k], PAPER_PUSH)
+    assert np.count_nonzero(np.any(np.asarray(log.push) != 0, axis=-1)) == 1  # once
+    # Applied right after the solve: the measurement of that phase is pre-push…
+    assert abs(float(log.measured[k, 6]) - 0.5) < 0.05
+    # …and the first division of the phase already moves with v + J/m.
+    assert float(log.states.v[k, 0, 0]) < 0.5 - 0.5 * 23.1 / 33.0
+    assert s["max_abs_roll"] > 0.1  # the push did something
+    speeds = _phase_start_speed(pushed, after=2.5)
+    assert np.all(np.abs(speeds - 0.5) <= PUSH_SPEED_TOL)
+
+
+def test_no_recompile_for_new_data(trot, pushed):
+    size = _closed_loop_jit._cache_size()
+    again = simulate(_scenario(0.7), CONFIG)
+    assert _closed_loop_jit._cache_size() == size
+    assert not summary(again)["fallen"]
+
+
+def _split_iterations(rollout: Rollout):
+    """(rollout without the solver iteration counts, those counts)."""
+    counts = {k: np.asarray(getattr(rollout.stats, k)) for k in ITERATION_LEAVES}
+    counts["log"] = np.asarray(rollout.log.iterations)
+    stats = rollout.stats._replace(**{k: None for k in ITERATION_LEAVES})
+    rest = rollout._replace(stats=stats, log=rollout.log._replace(iterations=None), wall_seconds=None,
+                            solve_seconds=None)
+    return rest, counts
+
+
+def test_batch_equals_single(batch, batch_scenarios):
+    for b, sc in enumerate(batch_scenarios):
+        alone, alone_its = _split_iterations(simulate(sc, CONFIG))
+        member, member_its = _split_iterations(jax.tree_util.tree_map(lambda x: np.asarray(x)[b], batch))
+        assert tree_allclose(member, alone, rtol=BATCH_TOL, atol=BATCH_TOL), \
+            f"batch member {b} differs from its single rollout"
+        assert np.array_equal(member.log.status, alone.log.status)
+        assert np.mean(member_its["log"] != alone_its["log"]) <= 0.25  # mostly identical
+
+
+def test_batch_follows_time_varying_commands(batch):
+    s = summary(batch)
+    log = jax.tree_util.tree_map(np.asarray, batch.log)
+    # Member 0: pushed at the start of phase 1, ramped 0.5 → 0.8 m/s; back on its command.
+    assert not s["fallen"][0]
+    assert abs(log.measured[0, -1, 6] - 0.8) <= PUSH_SPEED_TOL
+    # Member 1: turning at a yaw rate ramped 0 → 0.5 rad/s, truth 9% heavier than the model.
+    assert not s["fallen"][1]
+    yaw_d = log.yaw_desired[1, -1]
+    assert yaw_d == pytest.approx(0.25 + 0.5 * 0.75, rel=1e-9)  # ∫ψ̇ dt up to the last phase start
+    assert abs(log.measured[1, -1, 5] - yaw_d) <= YAW_TOL
+    assert abs(np.hypot(*log.measured[1, -1, 6:8]) - 0.5) <= PUSH_SPEED_TOL
+
+
+def test_fallen_rollout_is_frozen(batch):
+    s = summary(batch)
+    assert list(s["fallen"]) == [False, False, True]
+    assert 1.0 < float(s["fall_time"][2]) < 1.5
+    for leaf in jax.tree_util.tree_leaves(batch.log):
+        arr = np.asarray(leaf)
+        if arr.dtype.kind == "f":
+            assert np.all(np.isfinite(arr)), "a fallen member leaked non-finite values"
+    log = jax.tree_util.tree_map(lambda x: np.asarray(x)[2], batch.log)
+    after = np.asarray(log.division_time) > float(s["fall_time"][2]) + 0.07
+    p = np.asarray(log.states.p)[after]
+    assert len(p) > 10 and np.all(p == p[-1]), "the fallen state is not frozen"
+    assert not np.any(np.asarray(log.running)[np.asarray(log.time) > float(s["fall_time"][2])])
+    # The fallen member stops counting solves; the others ran all 12.
+    assert list(s["solves"][:2]) == [12, 12] and s["solves"][2] < 12
+
+
+def test_gradient_matches_finite_differences():
+    sc = standing_start("trot", 1.0, initial_speed=0.7)  # a transient to track
+    config = resolve_config(LoopConfig(duration=0.75, log="summary"), sc)
+
+    def cost(Q, R, values, mass):
+        s = sc._replace(weights=dataclasses.replace(sc.weights, Q=Q, R=R),
+                        commands=sc.commands._replace(values=values),
+                        model=dataclasses.replace(sc.model, mass=mass))
+        return closed_loop(s, config).stats.tracking_cost
+
+    args = (jnp.asarray(Weights().Q), jnp.asarray(Weights().R), jnp.asarray(sc.commands.values),
+            jnp.asarray(33.0))
+    value_and_grad = jax.jit(jax.value_and_grad(cost, argnums=(0, 1, 2, 3)))
+    value, grads = value_and_grad(*args)
+    assert np.isfinite(float(value)) and float(value) > 0
+    for g in grads:
+        assert np.all(np.isfinite(np.asarray(g)))
+    gQ, gR = np.asarray(grads[0]), np.asarray(grads[1])
+
+    def fd(which, k):
+        def f(x):
+            a = list(args)
+            a[which] = a[which].at[k].set(x)
+            return value_and_grad(*a)[0]
+
+        return float(central_difference(f, args[which][k]))
+
+    for which, k, g in ((0, 6, gQ[6]), (1, 5, gR[5])):  # Q on v_x; R on f_z of FR
+        ref = fd(which, k)
+        assert abs(ref) > 0, "finite difference vanished: pick a weight that matters"
+        assert np.sign(g) == np.sign(ref)
+        assert abs(g - ref) <= GRAD_RTOL * abs(ref), (which, k, g, ref)
+
+
+def test_seeds_and_warm_start():
+    table = gait_table("trot")
+    x0 = np.array([0.0, 0.0, 0.45, 0, 0, 0, 1.0, 0, 0, 0, 0, 0])
+    feet = np.asarray(standing_start("trot").footholds)
+    p0 = build_problem(x0, feet, "trot", 0, (1.0, 0.0, 0.0))
+    p1 = build_problem(x0, feet, "trot", 1, (1.0, 0.0, 0.0))
+    rng = np.random.default_rng(0)
+    plan = Guess(X=jnp.asarray(rng.normal(size=(9, 12))), U=jnp.asarray(rng.normal(size=(8, 24))))
+
+    @jax.jit  # one small compile instead of hundreds of eager dispatches
+    def seeds(p0, p1, plan):
+        hz0, hz1 = (horizon(table, k, n_phases=2, divisions=4) for k in (0, 1))
+        shifted = _shift(plan, _stages_in_first_phase(hz0))
+        warm = _initial_guess(p1, hz1, LoopConfig(seed="warm"), shifted, jnp.asarray(True))
+        first = _initial_guess(p1, hz1, LoopConfig(seed="warm"), shifted, jnp.asarray(False))
+        a, b = (_initial_guess(p0, hz0, LoopConfig(seed=c), shifted, jnp.asarray(True)) for c in ("A", "B"))
+        return warm, first, a, b, _reference_plan(p0)
+
+    warm, first, a, b, ref = seeds(p0, p1, plan)
+    # The first phase of the new horizon is the second of the old; the new last phase is seeded as case D.
+    assert np.array_equal(warm.U[:4], plan.U[4:]) and np.array_equal(warm.X[:4], plan.X[4:8])
+    assert np.array_equal(warm.U[4:], p1.uref[4:]) and np.array_equal(warm.X[4:], p1.xd[4:])
+    assert np.array_equal(first.U, p1.uref)  # no previous plan: case D
+    u = lambda g: np.asarray(g.U).reshape(8, 4, 2, 3)  # noqa: E731
+    assert np.all(u(a) == 0.0)
+    assert np.all(u(b)[:, :, 0] == 0.0) and np.array_equal(u(b)[:, :, 1], u(ref)[:, :, 1])
+
+
+def test_command_schedule_interpolation():
+    times, values = jnp.array([1.0, 2.0, 2.0, 3.0]), jnp.array([[0.0], [1.0], [5.0], [7.0]])
+    t = jnp.array([0.0, 1.0, 1.5, 2.0, 2.5, 3.0, 9.0])
+    interp = jax.jit(_interp)
+    assert np.allclose(interp(t, times, values)[:, 0], [0.0, 0.0, 0.5, 5.0, 6.0, 7.0, 7.0])
+    grad = jax.jit(jax.grad(lambda v: jnp.sum(_interp(t, times, v))))(values)
+    assert np.all(np.isfinite(grad))
+    assert np.allclose(_interp(t, jnp.array([0.5]), jnp.array([[2.0]]))[:, 0], 2.0)
+
+
+@pytest.mark.parametrize(
+    "make, message",
+    [
+        (lambda: standing_start("gallop", 1.0), "unknown gait"),
+        (lambda: simulate(standing_start("trot", 1.0)._replace(footholds=np.zeros((3, 3))), CONFIG), "footholds"),
+        (lambda: simulate(standing_start("trot", 1.0)._replace(
+            state=TruthState(p=np.array([0.0, np.nan, 0.45]), q=np.array([1.0, 0, 0, 0]), v=np.zeros(3),
+                             w=np.zeros(3))), CONFIG), "state.p"),
+        (lambda: LoopConfig(duration=-1.0), "duration"),
+        (lambda: LoopConfig(seed="E"), "seed"),
+        (lambda: LoopConfig(divisions=0), "divisions"),
+        (lambda: simulate(standing_start("trot", 1.0, commands=ramp_commands([2.0, 1.0], [0.5, 1.0])), CONFIG),
+         "non-decreasing"),
+        (lambda: simulate(standing_start("trot", 1.0, pushes=make_pushes([-1.0], [[1.0, 0, 0]])), CONFIG),
+         "pushes.times"),
+        (lambda: simulate(standing_start("trot", 1.0)._replace(gait="canter"), CONFIG), "unknown gait"),
+        (lambda: simulate_batch(standing_start("trot", 1.0), CONFIG), "batch"),
+        (lambda: simulate(standing_start("trot", 1.0), CONFIG, timing="sometimes"), "timing"),
+    ],
+)
+def test_bad_inputs_raise(make, message):
+    with pytest.raises(ValueError, match=message):
+        make()
