@@ -86,7 +86,7 @@ def test_ipopt_reproduces_reference(stem):
 
 
 def test_slsqp_reproduces_reference():
-    problem, sol = _load("trot_v0.5_N2_K4")
+    problem, sol = _load("bound_v1.0_N2_K4")  # 31 SLSQP iterations (the trot takes 62)
     res = peers.solve_slsqp(problem)
     assert res.success, res.message
     assert res.objective == pytest.approx(float(sol["obj"]), rel=SLSQP_RTOL)

@@ -1,0 +1,1036 @@
+"""Solver benchmark of jaxmpc: latency, throughput, dtype, peers, convergence, scaling.
+
+Run from the repository root::
+
+    python benchmarks/solve.py            # full run, writes benchmarks/RESULTS.md
+    python benchmarks/solve.py --quick    # smaller run, writes <tmp>/RESULTS_quick.md
+
+Sections (SPEC §11; STYLE §6):
+
+a. single-solve latency of ``jaxmpc._solver.solve`` (jitted, one problem per
+   call, every call a different problem), cold from the case-D seed and
+   warm-started from the solution of a similar problem;
+b. batched throughput of ``jit(vmap(solve))``;
+c. float32 (a subprocess with x64 off) beside float64;
+d. IPOPT (one process; two processes pinned one per core) and SLSQP on the
+   same problems, objectives and speed compared;
+e. convergence over perturbed problems of five gaits, objectives against IPOPT;
+f. cost per iteration against the horizon N;
+g. the seeds of Table III (cases A–D) on the trot;
+h. matmul peak GFLOP/s and the fraction the solver achieves.
+
+Every section runs in its own subprocess with a time limit (the XLA CPU
+runtime has been seen to wedge in ``block_until_ready`` on this machine; a
+wedged section is killed, retried once and reported, and the rest goes on).
+The results file is written entirely by this script: machine, versions,
+dtype, batch sizes, thread settings and every table.  Progress lines with an
+ETA go to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import pathlib
+import subprocess
+import sys
+import tempfile
+import time
+import traceback
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+# ---------------------------------------------------------------------------
+# Configuration
+# ---------------------------------------------------------------------------
+
+LATENCY_CONFIGS = [("trot", 2, 4), ("bound", 2, 4), ("rotary_gallop", 3, 4)]
+STUDY_GAITS = ["trot", "bound", "pace", "pronk", "rotary_gallop"]
+VIOL_TOL = 1e-6  # converged: violation and stationarity at most this (SI units / scaled)
+STAT_TOL = 1e-6
+AGREE_RTOL = 1e-5  # objective agreement target with IPOPT
+
+
+@dataclasses.dataclass(frozen=True)
+class Sizes:
+    latency_n: int
+    slsqp_n: int
+    batches: tuple[int, ...]
+    pool: int
+    repeats: int
+    study_n: int
+    horizon_n: int
+    horizons: tuple[int, ...]
+    cases_n: int
+    float32_n: int
+    float32_batches: tuple[int, ...]
+    peak_n: int
+    section_timeout: float
+
+
+FULL = Sizes(latency_n=120, slsqp_n=30, batches=(1, 16, 64, 256, 1024, 4096), pool=1024, repeats=5,
+             study_n=200, horizon_n=40, horizons=(2, 3, 4, 5, 6), cases_n=100, float32_n=100,
+             float32_batches=(1, 16, 64, 256, 1024), peak_n=2048, section_timeout=5400.0)
+QUICK = Sizes(latency_n=100, slsqp_n=5, batches=(1, 16, 64, 256), pool=256, repeats=3,
+              study_n=30, horizon_n=10, horizons=(2, 3, 4, 5, 6), cases_n=20, float32_n=30,
+              float32_batches=(1, 64), peak_n=2048, section_timeout=1800.0)
+
+
+# ---------------------------------------------------------------------------
+# Small utilities (no JAX)
+# ---------------------------------------------------------------------------
+
+
+class Progress:
+    """Progress lines with elapsed time and ETA on stderr (at most ~2 per second)."""
+
+    def __init__(self, label: str, total: int):
+        self.label, self.total = label, max(int(total), 1)
+        self.t0 = time.perf_counter()
+        self.last = -1.0
+        self.done = 0
+
+    def step(self, k: int = 1, note: str = "") -> None:
+        self.done += k
+        now = time.perf_counter()
+        if now - self.last < 0.5 and self.done < self.total:
+            return
+        self.last = now
+        el = now - self.t0
+        eta = el / self.done * (self.total - self.done) if self.done else float("nan")
+        print(f"  [{self.label}] {self.done}/{self.total}  elapsed {_fmt_s(el)}  ETA {_fmt_s(eta)}"
+              f"{'  ' + note if note else ''}", file=sys.stderr, flush=True)
+
+
+def log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _fmt_s(s: float) -> str:
+    if s is None or not math.isfinite(s):
+        return "?"
+    if s < 60:
+        return f"{s:.1f}s"
+    if s < 3600:
+        return f"{s / 60:.1f}min"
+    return f"{s / 3600:.2f}h"
+
+
+def fmt(x, digits: int = 3) -> str:
+    """Compact number formatting for tables."""
+    if x is None:
+        return "–"
+    if isinstance(x, (bool, np.bool_)):
+        return "yes" if x else "no"
+    if isinstance(x, (int, np.integer)):
+        return str(int(x))
+    x = float(x)
+    if not math.isfinite(x):
+        return str(x)
+    if x == 0:
+        return "0"
+    a = abs(x)
+    if 1e-3 <= a < 1e5:
+        return f"{x:.{digits}g}" if a < 1 else f"{x:,.{max(digits - int(math.log10(a)) - 1, 0)}f}"
+    return f"{x:.{max(digits - 1, 1)}e}"
+
+
+def ms(x) -> str:
+    """Seconds as milliseconds, 3 significant digits (no exponent)."""
+    if x is None or not math.isfinite(float(x)):
+        return "–"
+    v = 1e3 * float(x)
+    return f"{v:,.0f}" if abs(v) >= 100 else f"{v:.3g}"
+
+
+def table(headers, rows) -> str:
+    out = ["| " + " | ".join(headers) + " |", "|" + "|".join(" --- " for _ in headers) + "|"]
+    out += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(out) + "\n"
+
+
+def stats(values) -> dict:
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=float)
+    if v.size == 0:
+        return {"n": 0, "median": None, "p90": None, "min": None, "max": None, "mean": None, "std": None}
+    return {"n": int(v.size), "median": float(np.median(v)), "p90": float(np.percentile(v, 90)),
+            "min": float(v.min()), "max": float(v.max()), "mean": float(v.mean()), "std": float(v.std())}
+
+
+def _json_default(o):
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.bool_):
+        return bool(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+def rel_diff(a, b) -> float:
+    return (float(a) - float(b)) / max(abs(float(b)), 1e-12)
+
+
+# ---------------------------------------------------------------------------
+# JAX-side helpers (imported lazily so that spawned IPOPT workers stay light)
+# ---------------------------------------------------------------------------
+
+
+def _jax():
+    import jax
+    import jax.numpy as jnp
+
+    import jaxmpc
+    from jaxmpc import _solver
+
+    return jax, jnp, jaxmpc, _solver
+
+
+def n_phases_of(gait: str) -> int:
+    _, _, jaxmpc, _ = _jax()
+    return int(jaxmpc.gait_table(gait).n_phases)
+
+
+def make_problems(gait: str, n: int, N: int, K: int, *, seed0: int, speed=(0.0, 2.0), yaw=(-1.0, 1.0),
+                  label: str = "build"):
+    """``n`` perturbed problems (every phase of the gait in turn, speeds and yaw rates drawn).
+
+    Returns:
+        (problems, meta): lists; meta rows are dicts (gait, speed, yaw_rate, phase, seed).
+    """
+    _, _, jaxmpc, _ = _jax()
+    rng = np.random.default_rng(seed0)
+    nph = n_phases_of(gait)
+    problems, meta = [], []
+    prog = Progress(f"{label} {gait}", n)
+    for k in range(n):
+        m = {"gait": gait, "speed": float(rng.uniform(*speed)), "yaw_rate": float(rng.uniform(*yaw)),
+             "phase": int(k % nph), "seed": int(seed0 + k), "N": N, "K": K}
+        problems.append(jaxmpc.scenario_problem(gait, m["speed"], m["yaw_rate"], m["phase"], seed=m["seed"],
+                                                n_phases=N, divisions=K))
+        meta.append(m)
+        prog.step()
+    return problems, meta
+
+
+def similar_problem(problem, m: dict, rng):
+    """The same gait, phase and command from a slightly different measured state."""
+    _, _, jaxmpc, _ = _jax()
+    x0 = np.asarray(problem.x0, dtype=np.float64).copy()
+    x0[0:3] += rng.uniform(-0.005, 0.005, 3)
+    x0[3:6] += rng.uniform(-0.02, 0.02, 3)
+    x0[6:9] += rng.uniform(-0.05, 0.05, 3)
+    x0[9:12] += rng.uniform(-0.05, 0.05, 3)
+    cmd = np.asarray(problem.commands[0], dtype=np.float64)
+    return jaxmpc.build_problem(x0, np.asarray(problem.footholds, np.float64), m["gait"], m["phase"], cmd,
+                                yaw_d0=0.0, n_phases=m["N"], divisions=m["K"])
+
+
+def stack(problems):
+    jax, jnp, _, _ = _jax()
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *problems)
+
+
+def sized_options(problems, **kw):
+    _, _, _, S = _jax()
+    slots, holds = S.required_sizes(stack(problems))
+    return S.SolverOptions(max_slots=slots, max_footholds=holds, **kw)
+
+
+def seed_init(problem, forces=True, footholds=True):
+    _, _, jaxmpc, S = _jax()
+    return S.Guess(*jaxmpc.seed_guess(problem, forces=forces, footholds=footholds))
+
+
+_SOLVE_JIT = None
+
+
+def solve_jit():
+    global _SOLVE_JIT
+    if _SOLVE_JIT is None:
+        jax, _, _, S = _jax()
+        _SOLVE_JIT = jax.jit(S.solve, static_argnames=("options",))
+    return _SOLVE_JIT
+
+
+def compile_single(problem, options, init):
+    """Lower and compile the single-problem solve; returns (compile_s, flops estimate or None)."""
+    t0 = time.perf_counter()
+    lowered = solve_jit().lower(problem, options=options, init=init)
+    compiled = lowered.compile()
+    compile_s = time.perf_counter() - t0
+    return compile_s, _flops(compiled, lowered)
+
+
+def _flops(compiled, lowered=None):
+    """XLA's flop count of a compiled (else lowered) computation, or None (reason logged)."""
+    for what, obj in (("compiled", compiled), ("lowered", lowered)):
+        if obj is None:
+            continue
+        try:
+            ca = obj.cost_analysis()
+            if isinstance(ca, (list, tuple)):
+                ca = ca[0] if ca else {}
+            f = (ca or {}).get("flops")
+            if f is not None and f > 0:
+                return float(f)
+            log(f"  (cost analysis of the {what} computation has no flop count: {f!r})")
+        except Exception as err:  # noqa: BLE001  (cost analysis is optional)
+            log(f"  (cost analysis of the {what} computation failed: {err!r})")
+    return None
+
+
+def timed_solve(problem, options, init):
+    jax, _, _, _ = _jax()
+    t0 = time.perf_counter()
+    out = solve_jit()(problem, options=options, init=init)
+    jax.block_until_ready(out)
+    return time.perf_counter() - t0, out
+
+
+def status_name(code: int) -> str:
+    _, _, _, S = _jax()
+    try:
+        return S.Status(int(code)).name
+    except ValueError:
+        return str(int(code))
+
+
+def solution_row(out) -> dict:
+    return {"objective": float(out.objective), "iterations": int(out.iterations), "status": int(out.status),
+            "violation": float(out.violation), "stationarity": float(out.stationarity),
+            "converged": bool(float(out.violation) <= VIOL_TOL and float(out.stationarity) <= STAT_TOL)}
+
+
+def thread_count() -> int | None:
+    try:
+        return len(os.listdir("/proc/self/task"))
+    except OSError:
+        return None
+
+
+# ---------------------------------------------------------------------------
+# IPOPT helpers
+# ---------------------------------------------------------------------------
+
+
+def ipopt_available() -> bool:
+    try:
+        import casadi  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def ipopt_sequential(problems, label, guesses=None):
+    from benchmarks import peers
+
+    dicts = [peers.problem_arrays(p) for p in problems]
+    for d in dicts:  # build every structure's NLP before any clock
+        peers.ipopt_solver(d)
+    peers.solve_ipopt(dicts[0])
+    rows = []
+    prog = Progress(label, len(dicts))
+    for k, d in enumerate(dicts):
+        r = peers.solve_ipopt(d, None if guesses is None else guesses[k])
+        rows.append({"objective": r.objective, "iterations": r.iterations, "success": r.success,
+                     "time_s": r.time_s, "ipopt_wall_s": r.solver_time_s, "violation": r.violation,
+                     "message": r.message})
+        prog.step()
+    return rows
+
+
+def ipopt_parallel(problems, label, processes: int = 2):
+    """IPOPT in ``processes`` spawned workers, each pinned to one core; returns (wall_s, rows)."""
+    import multiprocessing as mp
+
+    from benchmarks import peers
+
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(processes))
+    processes = max(1, min(processes, len(cores)))
+    dicts = [peers.problem_arrays(p) for p in problems]
+    chunks = [dicts[i::processes] for i in range(processes)]
+    ctx = mp.get_context("spawn")
+    workers = []
+    log(f"  [{label}] starting {processes} pinned IPOPT workers on cores {cores[:processes]}")
+    for i in range(processes):
+        parent, child = ctx.Pipe()
+        proc = ctx.Process(target=peers.ipopt_worker, args=(cores[i], chunks[i], child), daemon=True)
+        proc.start()
+        workers.append((proc, parent))
+    for proc, conn in workers:
+        if not conn.poll(600):
+            raise RuntimeError("IPOPT worker did not get ready within 600 s")
+        assert conn.recv() == "ready"
+    t0 = time.perf_counter()
+    for _, conn in workers:
+        conn.send("go")
+    results = [conn.recv() for _, conn in workers]
+    wall = time.perf_counter() - t0
+    for proc, _ in workers:
+        proc.join(30)
+    rows = [None] * len(dicts)
+    for i, (_, chunk_rows) in enumerate(results):
+        for j, (obj, it, ok, t) in enumerate(chunk_rows):
+            rows[i + j * processes] = {"objective": obj, "iterations": it, "success": ok, "time_s": t}
+    return wall, [r[0] for r in results], rows
+
+
+# ---------------------------------------------------------------------------
+# Sections (each runs in a child process and returns {"parts": {...}, "data": {...}})
+# ---------------------------------------------------------------------------
+
+
+def sec_latency(sz: Sizes, gait: str, N: int, K: int) -> dict:
+    """(a) single-solve latency, cold and warm; (d) IPOPT and SLSQP on the same problems."""
+    jax, _, _, S = _jax()
+    label = f"{gait} N={N} K={K}"
+    problems, meta = make_problems(gait, sz.latency_n, N, K, seed0=1000, label=f"latency {label}")
+    rng = np.random.default_rng(7)
+    similar = [similar_problem(p, m, rng) for p, m in zip(problems, meta)]
+    options = sized_options(problems + similar)
+    inits = [seed_init(p) for p in problems]
+    log(f"  [latency {label}] compiling (slots {options.max_slots}, footholds {options.max_footholds})")
+    compile_s, flops = compile_single(problems[0], options, inits[0])
+    timed_solve(problems[0], options, inits[0])  # first call after compile
+    cold, sols = [], []
+    prog = Progress(f"latency {label} cold", len(problems))
+    for p, g in zip(problems, inits):
+        t, out = timed_solve(p, options, g)
+        cold.append(dict(solution_row(out), time_s=t))
+        sols.append(out)
+        prog.step()
+    warm, cold_sim = [], []
+    prog = Progress(f"latency {label} warm", len(problems))
+    for out, ps in zip(sols, similar):
+        t, o = timed_solve(ps, options, S.Guess(out.X, out.U))
+        warm.append(dict(solution_row(o), time_s=t))
+        t, o = timed_solve(ps, options, seed_init(ps))
+        cold_sim.append(dict(solution_row(o), time_s=t))
+        prog.step()
+    data = {"label": label, "gait": gait, "N": N, "K": K, "T": N * K, "n": len(problems),
+            "slots": options.max_slots, "footholds": options.max_footholds, "compile_s": compile_s,
+            "flops_body": flops, "threads": thread_count(), "cold": cold, "warm": warm, "cold_similar": cold_sim}
+    parts = {"a": _latency_md(data)}
+    # (d) peers on the same problems
+    try:
+        parts["d"], data["peers"] = _peers_block(problems, cold, label, sz)
+    except Exception:  # noqa: BLE001
+        parts["d"] = f"#### {label}\n\nPeer comparison failed:\n\n```\n{traceback.format_exc()}```\n"
+    return {"parts": parts, "data": data}
+
+
+def _latency_md(d: dict) -> str:
+    rows = []
+    for name, runs in (("cold (case-D seed)", d["cold"]), ("cold, similar problems", d["cold_similar"]),
+                       ("warm (previous solution of a similar problem)", d["warm"])):
+        t = stats([r["time_s"] for r in runs])
+        it = stats([r["iterations"] for r in runs])
+        conv = sum(r["converged"] for r in runs)
+        rows.append([name, len(runs), ms(t["median"]), ms(t["p90"]), ms(t["min"]), ms(t["max"]),
+                     fmt(it["median"]), fmt(it["mean"]), f"{conv}/{len(runs)}"])
+    hdr = ["start", "solves", "median ms", "p90 ms", "min ms", "max ms", "median iters", "mean iters", "converged"]
+    statuses = _status_counts(d["cold"])
+    return (f"#### {d['label']} (T = {d['T']}, slots S = {d['slots']}, footholds P = {d['footholds']})\n\n"
+            f"Compile (lower + compile, excluded below): **{d['compile_s']:.1f} s**. "
+            f"Threads in the process: {d['threads']}.\n\n" + table(hdr, rows)
+            + f"\nCold-start status counts: {statuses}.\n\n")
+
+
+def _status_counts(runs) -> str:
+    counts: dict[str, int] = {}
+    for r in runs:
+        counts[status_name(r["status"])] = counts.get(status_name(r["status"]), 0) + 1
+    return ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
+
+
+def _peers_block(problems, cold, label, sz: Sizes):
+    from benchmarks import peers
+
+    data: dict = {}
+    lines = [f"#### {label}\n"]
+    jx = stats([r["time_s"] for r in cold])
+    if not ipopt_available():
+        return f"#### {label}\n\ncasadi is not installed: IPOPT comparison skipped.\n\n", data
+    ip = ipopt_sequential(problems, f"ipopt {label}")
+    data["ipopt"] = ip
+    ip_t = stats([r["time_s"] for r in ip])
+    ip_w = stats([r["ipopt_wall_s"] for r in ip])
+    ip_it = stats([r["iterations"] for r in ip])
+    try:
+        wall2, walls2, rows2 = ipopt_parallel(problems, f"ipopt2 {label}")
+        data["ipopt2"] = {"wall_s": wall2, "worker_wall_s": walls2}
+    except Exception:  # noqa: BLE001
+        wall2, rows2 = None, None
+        lines.append(f"Two-process IPOPT failed: `{traceback.format_exc().splitlines()[-1]}`\n")
+    # SLSQP on a subset
+    m = min(sz.slsqp_n, len(problems))
+    sl = []
+    prog = Progress(f"slsqp {label}", m)
+    for p in problems[:m]:
+        r = peers.solve_slsqp(p)
+        sl.append({"objective": r.objective, "iterations": r.iterations, "success": r.success, "time_s": r.time_s,
+                   "violation": r.violation})
+        prog.step()
+    data["slsqp"] = sl
+    sl_t = stats([r["time_s"] for r in sl])
+    n = len(problems)
+    jx_thr = 1.0 / jx["median"] if jx["median"] else None
+    rows = [["jaxmpc (jit, 1 problem/call, both cores to XLA)", n, ms(jx["median"]), ms(jx["p90"]),
+             fmt(stats([r["iterations"] for r in cold])["mean"]), fmt(n / sum(r["time_s"] for r in cold)), "1"],
+            ["IPOPT, 1 process (solver call)", n, ms(ip_t["median"]), ms(ip_t["p90"]), fmt(ip_it["mean"]),
+             fmt(n / sum(r["time_s"] for r in ip)), fmt(ip_t["median"] / jx["median"])],
+            ["IPOPT, its own t_wall_total", n, ms(ip_w["median"]), ms(ip_w["p90"]), "", "", ""],
+            ["IPOPT, 2 processes pinned to one core each", n, "", "", "", fmt(n / wall2) if wall2 else "failed",
+             fmt(jx_thr / (n / wall2)) if wall2 and jx_thr else ""],
+            [f"SLSQP (first {m} problems)", m, ms(sl_t["median"]), ms(sl_t["p90"]),
+             fmt(stats([r["iterations"] for r in sl])["mean"]), fmt(m / sum(r["time_s"] for r in sl)) if sl else "",
+             fmt(sl_t["median"] / jx["median"]) if sl else ""]]
+    lines.append(table(["solver", "solves", "median ms", "p90 ms", "mean iters", "solves/s",
+                        "jaxmpc speed-up (median time ratio; 2-process row: throughput ratio)"], rows))
+    # objective agreement
+    both = [(c, i) for c, i in zip(cold, ip) if c["converged"] and i["success"]]
+    rel = [rel_diff(c["objective"], i["objective"]) for c, i in both]
+    agree = sum(abs(x) <= AGREE_RTOL for x in rel)
+    lower = sum(x < -AGREE_RTOL for x in rel)
+    higher = sum(x > AGREE_RTOL for x in rel)
+    ip_ok = sum(r["success"] for r in ip)
+    jx_ok = sum(r["converged"] for r in cold)
+    lines.append(f"\nObjectives: IPOPT converged on {ip_ok}/{n}, jaxmpc on {jx_ok}/{n}; where both did "
+                 f"({len(both)}): |rel. diff| median {fmt(np.median(np.abs(rel)) if rel else None)}, max "
+                 f"{fmt(np.max(np.abs(rel)) if rel else None)}; agree to {AGREE_RTOL:g}: {agree}, "
+                 f"jaxmpc lower (another local minimum): {lower}, jaxmpc higher: {higher}.\n")
+    sl_rel = [rel_diff(s["objective"], i["objective"]) for s, i in zip(sl, ip) if s["success"] and i["success"]]
+    lines.append(f"SLSQP vs IPOPT: converged {sum(s['success'] for s in sl)}/{m}; |rel. diff| median "
+                 f"{fmt(np.median(np.abs(sl_rel)) if sl_rel else None)}, max "
+                 f"{fmt(np.max(np.abs(sl_rel)) if sl_rel else None)}.\n")
+    if rows2 is not None:
+        d2 = [abs(rel_diff(a["objective"], b["objective"])) for a, b in zip(rows2, ip)]
+        lines.append(f"Two-process IPOPT objectives equal the one-process ones to {fmt(max(d2))} (relative).\n")
+    data["summary"] = {"jaxmpc_median_s": jx["median"], "ipopt_median_s": ip_t["median"],
+                       "ipopt2_solves_per_s": n / wall2 if wall2 else None, "slsqp_median_s": sl_t["median"]}
+    return "\n".join(lines) + "\n", data
+
+
+def sec_throughput(sz: Sizes, gait: str, N: int, K: int) -> dict:
+    """(b) batched throughput of jit(vmap(solve))."""
+    jax, _, _, S = _jax()
+    label = f"{gait} N={N} K={K}"
+    pool_n = min(sz.pool, max(sz.batches))
+    problems, _ = make_problems(gait, pool_n, N, K, seed0=5000, label=f"throughput {label}")
+    options = sized_options(problems)
+    batched = jax.jit(jax.vmap(lambda p, g: S.solve(p, options, g)))
+    rows, data_rows = [], []
+    for B in sz.batches:
+        try:
+            sel = [problems[k % pool_n] for k in range(B)]
+            P = stack(sel)
+            G = jax.vmap(lambda p: S.Guess(*_jax()[2].seed_guess(p)))(P)
+            log(f"  [throughput {label}] batch {B}: compiling")
+            t0 = time.perf_counter()
+            lowered = batched.lower(P, G)
+            compiled = lowered.compile()
+            compile_s = time.perf_counter() - t0
+            flops = _flops(compiled, lowered)
+            out = compiled(P, G)
+            jax.block_until_ready(out)
+            times = []
+            prog = Progress(f"throughput {label} batch {B}", sz.repeats)
+            for _ in range(sz.repeats):
+                t0 = time.perf_counter()
+                out = compiled(P, G)
+                jax.block_until_ready(out)
+                times.append(time.perf_counter() - t0)
+                prog.step()
+            it = np.asarray(out.iterations)
+            conv = (np.asarray(out.violation) <= VIOL_TOL) & (np.asarray(out.stationarity) <= STAT_TOL)
+            thr = [B / t for t in times]
+            r = {"batch": B, "compile_s": compile_s, "times": times, "solves_per_s_median": float(np.median(thr)),
+                 "solves_per_s_min": float(min(thr)), "solves_per_s_max": float(max(thr)),
+                 "max_iterations": int(it.max()), "mean_iterations": float(it.mean()),
+                 "converged": int(conv.sum()), "flops_body": flops, "distinct": min(B, pool_n)}
+            data_rows.append(r)
+            rows.append([B, min(B, pool_n), f"{compile_s:.1f}", ms(np.median(times)), fmt(r["solves_per_s_median"]),
+                         f"{fmt(r['solves_per_s_min'])}–{fmt(r['solves_per_s_max'])}", r["max_iterations"],
+                         fmt(r["mean_iterations"]), f"{r['converged']}/{B}"])
+        except Exception:  # noqa: BLE001
+            rows.append([B, "", "", "failed", traceback.format_exc().splitlines()[-1][:120], "", "", "", ""])
+    md = (f"#### {label} (slots S = {options.max_slots}, footholds P = {options.max_footholds}; "
+          f"{sz.repeats} timed repeats per batch)\n\n"
+          + table(["batch", "distinct problems", "compile s", "median ms / batch", "solves/s (median)",
+                   "solves/s (min–max)", "loop iterations (slowest member)", "mean iterations", "converged"], rows)
+          + "\n")
+    return {"parts": {"b": md}, "data": {"label": label, "rows": data_rows, "threads": thread_count()}}
+
+
+def sec_float32(sz: Sizes) -> dict:
+    """(c) float32 in this (x64-off) process: latency, throughput, convergence and accuracy vs IPOPT."""
+    jax, jnp, _, S = _jax()
+    assert not jax.config.jax_enable_x64
+    parts, data = [], {}
+    configs = LATENCY_CONFIGS if sz is FULL else LATENCY_CONFIGS[:1]
+    for gait, N, K in configs:
+        label = f"{gait} N={N} K={K}"
+        problems, _ = make_problems(gait, sz.float32_n, N, K, seed0=1000, label=f"float32 {label}")
+        assert problems[0].x0.dtype == jnp.float32
+        options = sized_options(problems)
+        inits = [seed_init(p) for p in problems]
+        compile_s, _ = compile_single(problems[0], options, inits[0])
+        timed_solve(problems[0], options, inits[0])
+        runs = []
+        prog = Progress(f"float32 latency {label}", len(problems))
+        for p, g in zip(problems, inits):
+            t, out = timed_solve(p, options, g)
+            runs.append(dict(solution_row(out), time_s=t))
+            prog.step()
+        t = stats([r["time_s"] for r in runs])
+        it = stats([r["iterations"] for r in runs])
+        per_it = stats([r["time_s"] / (r["iterations"] + 1) for r in runs])
+        acc = ""
+        if ipopt_available():
+            ip = ipopt_sequential(problems, f"float32 ipopt {label}")
+            rel = [abs(rel_diff(r["objective"], i["objective"])) for r, i in zip(runs, ip)
+                   if i["success"] and np.isfinite(r["objective"])]
+            acc = (f" Objective vs IPOPT (float64) where IPOPT converged: |rel. diff| median "
+                   f"{fmt(np.median(rel) if rel else None)}, 90th pct "
+                   f"{fmt(np.percentile(rel, 90) if rel else None)}.")
+        thr_rows = []
+        batched = jax.jit(jax.vmap(lambda p, g: S.solve(p, options, g)))
+        for B in sz.float32_batches:
+            try:
+                sel = [problems[k % len(problems)] for k in range(B)]
+                P = stack(sel)
+                G = jax.vmap(lambda p: S.Guess(*_jax()[2].seed_guess(p)))(P)
+                compiled = batched.lower(P, G).compile()
+                jax.block_until_ready(compiled(P, G))
+                times = []
+                for _ in range(sz.repeats):
+                    t0 = time.perf_counter()
+                    jax.block_until_ready(compiled(P, G))
+                    times.append(time.perf_counter() - t0)
+                thr_rows.append([B, ms(np.median(times)), fmt(B / np.median(times)),
+                                 f"{fmt(B / max(times))}–{fmt(B / min(times))}"])
+            except Exception:  # noqa: BLE001
+                thr_rows.append([B, "failed", traceback.format_exc().splitlines()[-1][:120], ""])
+        data[label] = {"runs": runs, "compile_s": compile_s}
+        parts.append(
+            f"#### float32, {label}\n\nCompile {compile_s:.1f} s. {len(runs)} single solves: median "
+            f"{ms(t['median'])} ms (p90 {ms(t['p90'])} ms), iterations mean {fmt(it['mean'])}, "
+            f"time per Newton step median {ms(per_it['median'])} ms; converged (violation, stationarity ≤ 1e-6) "
+            f"{sum(r['converged'] for r in runs)}/{len(runs)}; statuses: {_status_counts(runs)}; "
+            f"median stationarity at exit {fmt(stats([r['stationarity'] for r in runs])['median'])}.{acc}\n\n"
+            + table(["batch", "median ms / batch", "solves/s (median)", "solves/s (min–max)"], thr_rows) + "\n")
+    return {"parts": {"c": "\n".join(parts)}, "data": data}
+
+
+def sec_convergence(sz: Sizes, gait: str) -> dict:
+    """(e) convergence over perturbed problems of one gait, objectives against IPOPT."""
+    jax, _, jaxmpc, S = _jax()
+    N = jaxmpc.get_gait(gait).n_phases
+    K = 4
+    rng = np.random.default_rng(11 + STUDY_GAITS.index(gait))
+    nph = n_phases_of(gait)
+    problems, meta = [], []
+    prog = Progress(f"convergence {gait} build", sz.study_n)
+    for k in range(sz.study_n):
+        m = {"gait": gait, "speed": float(rng.uniform(0.0, 2.5)), "yaw_rate": float(rng.uniform(-1.5, 1.5)),
+             "phase": int(rng.integers(nph)), "seed": 20000 + k}
+        problems.append(jaxmpc.scenario_problem(gait, m["speed"], m["yaw_rate"], m["phase"], seed=m["seed"],
+                                                n_phases=N, divisions=K))
+        meta.append(m)
+        prog.step()
+    log(f"  [convergence {gait}] solve_problem on a batch of {len(problems)} (compiles first)")
+    t0 = time.perf_counter()
+    sol = S.solve_problem(stack(problems))
+    jax.block_until_ready(sol)
+    batch_s = time.perf_counter() - t0
+    rows = []
+    for k in range(len(problems)):
+        rows.append({"objective": float(sol.objective[k]), "iterations": int(sol.iterations[k]),
+                     "status": int(sol.status[k]), "violation": float(sol.violation[k]),
+                     "stationarity": float(sol.stationarity[k])})
+        rows[-1]["converged"] = rows[-1]["violation"] <= VIOL_TOL and rows[-1]["stationarity"] <= STAT_TOL
+    ip = None
+    if ipopt_available():
+        try:
+            _, _, ip = ipopt_parallel(problems, f"convergence {gait} ipopt")
+        except Exception:  # noqa: BLE001
+            ip = ipopt_sequential(problems, f"convergence {gait} ipopt")
+    n = len(problems)
+    conv = sum(r["converged"] for r in rows)
+    line = {"gait": gait, "N": N, "n": n, "converged": conv, "batch_s": batch_s,
+            "status": _status_counts(rows), "mean_iters": float(np.mean([r["iterations"] for r in rows]))}
+    fails = []
+    if ip is not None:
+        ok = [i["success"] for i in ip]
+        rel = [rel_diff(r["objective"], i["objective"]) if i["success"] else None for r, i in zip(rows, ip)]
+        line.update(ipopt_converged=sum(ok),
+                    agree=sum(1 for r, x in zip(rows, rel) if x is not None and r["converged"] and abs(x) <= AGREE_RTOL),
+                    lower=sum(1 for r, x in zip(rows, rel) if x is not None and r["converged"] and x < -AGREE_RTOL),
+                    higher=sum(1 for r, x in zip(rows, rel) if x is not None and r["converged"] and x > AGREE_RTOL),
+                    both=sum(1 for r, i in zip(rows, ip) if r["converged"] and i["success"]))
+    for k, (r, m) in enumerate(zip(rows, meta)):
+        x = rel[k] if ip is not None else None
+        bad_obj = x is not None and r["converged"] and abs(x) > AGREE_RTOL
+        if not r["converged"] or bad_obj:
+            fails.append([m["phase"], fmt(m["speed"]), fmt(m["yaw_rate"]), m["seed"], status_name(r["status"]),
+                          r["iterations"], fmt(r["violation"]), fmt(r["stationarity"]), fmt(r["objective"], 6),
+                          fmt(ip[k]["objective"], 6) if ip is not None else "–",
+                          (("yes" if ip[k]["success"] else "no") if ip is not None else "–"),
+                          fmt(x) if x is not None else "–"])
+    md = ""
+    if fails:
+        md = (f"<details><summary>{gait}: {len(fails)} problems not converged or not agreeing with IPOPT "
+              f"(scenario_problem(\"{gait}\", speed, yaw_rate, phase, seed), N={N}, K={K})</summary>\n\n"
+              + table(["phase", "speed", "yaw rate", "seed", "status", "iters", "violation", "stationarity",
+                       "objective", "IPOPT objective", "IPOPT ok", "rel. diff"], fails) + "\n</details>\n\n")
+    return {"parts": {"e_fail": md}, "data": {"line": line}}
+
+
+def sec_horizon(sz: Sizes) -> dict:
+    """(f) cost per iteration against the horizon N (trot, K = 4)."""
+    rows, data = [], []
+    for N in sz.horizons:
+        try:
+            problems, _ = make_problems("trot", sz.horizon_n, N, 4, seed0=3000 + N, label=f"horizon N={N}")
+            options = sized_options(problems)
+            inits = [seed_init(p) for p in problems]
+            log(f"  [horizon N={N}] compiling")
+            compile_s, flops = compile_single(problems[0], options, inits[0])
+            timed_solve(problems[0], options, inits[0])
+            runs = []
+            prog = Progress(f"horizon N={N}", len(problems))
+            for p, g in zip(problems, inits):
+                t, out = timed_solve(p, options, g)
+                runs.append(dict(solution_row(out), time_s=t))
+                prog.step()
+            t = stats([r["time_s"] for r in runs])
+            per = stats([r["time_s"] / (r["iterations"] + 1) for r in runs])
+            nvar = 3 * options.max_slots + 2 * options.max_footholds
+            d = {"N": N, "T": 4 * N, "slots": options.max_slots, "footholds": options.max_footholds, "nvar": nvar,
+                 "compile_s": compile_s, "median_s": t["median"], "per_iter_s": per["median"],
+                 "iters": stats([r["iterations"] for r in runs])["mean"], "flops_body": flops,
+                 "converged": sum(r["converged"] for r in runs), "n": len(runs)}
+            data.append(d)
+            rows.append([N, d["T"], d["slots"], d["footholds"], nvar, 5 * options.max_slots, f"{compile_s:.1f}",
+                         ms(t["median"]), fmt(d["iters"]), ms(per["median"]),
+                         fmt(flops / 1e6) if flops else "–", f"{d['converged']}/{d['n']}"])
+        except Exception:  # noqa: BLE001
+            rows.append([N, "", "", "", "", "", "", "failed", traceback.format_exc().splitlines()[-1][:120], "",
+                         "", ""])
+    md = (table(["N", "T", "slots S", "footholds P", "variables 3S+2P", "inequalities 5S", "compile s",
+                 "median ms / solve", "mean iters", "median ms / Newton step", "XLA MFLOP / step", "converged"],
+                rows)
+          + "\nms / Newton step = solve time ÷ (iterations + 1): the loop evaluates one more step than it takes.\n")
+    return {"parts": {"f": md}, "data": {"rows": data}}
+
+
+def sec_cases(sz: Sizes) -> dict:
+    """(g) cases A–D of Table III on the trot: seeds and weights, no warm start."""
+    _, jnp, _, S = _jax()
+    problems, _ = make_problems("trot", sz.cases_n, 2, 4, seed0=7000, label="cases trot")
+    options = sized_options(problems)
+    cases = [("A", False, False, True), ("B", True, False, True), ("C", True, True, True), ("D", True, True, False)]
+    rows, data = [], {}
+    compiled = False
+    for name, forces, feet, zero_r in cases:
+        ps = [p._replace(R=jnp.zeros_like(p.R)) if zero_r else p for p in problems]
+        inits = [seed_init(p, forces=forces, footholds=feet) for p in ps]
+        if not compiled:
+            compile_s, _ = compile_single(ps[0], options, inits[0])
+            timed_solve(ps[0], options, inits[0])
+            compiled = True
+        runs = []
+        prog = Progress(f"case {name}", len(ps))
+        for p, g in zip(ps, inits):
+            t, out = timed_solve(p, options, g)
+            runs.append(dict(solution_row(out), time_s=t))
+            prog.step()
+        t = stats([r["time_s"] for r in runs])
+        it = stats([r["iterations"] for r in runs])
+        ip_txt = ["–", "–", "–"]
+        if ipopt_available():
+            from benchmarks import peers
+
+            guesses = [peers.seed(p, forces=forces, footholds=feet) for p in ps]
+            ip = ipopt_sequential(ps, f"case {name} ipopt", guesses)
+            ipt = stats([r["time_s"] for r in ip])
+            ipi = stats([r["iterations"] for r in ip])
+            ip_txt = [f"{fmt(ipi['mean'])} ± {fmt(ipi['std'])}", f"{ms(ipt['mean'])} ± {ms(ipt['std'])}",
+                      f"{sum(r['success'] for r in ip)}/{len(ip)}"]
+        data[name] = {"runs": runs}
+        rows.append([name, "f_ref" if forces else "0", "r_ref" if feet else "0", "0" if zero_r else "Table I",
+                     f"{fmt(it['mean'])} ± {fmt(it['std'])}", f"{ms(t['mean'])} ± {ms(t['std'])}", ms(t["median"]),
+                     f"{sum(r['converged'] for r in runs)}/{len(runs)}", _status_counts(runs)] + ip_txt)
+    md = (f"{len(problems)} perturbed trot problems (N=2, K=4), every solve from its case's seed.\n\n"
+          + table(["case", "force seed", "foothold seed", "R", "jaxmpc iters mean ± std", "jaxmpc ms mean ± std",
+                   "jaxmpc median ms", "jaxmpc converged", "jaxmpc statuses", "IPOPT iters mean ± std",
+                   "IPOPT ms mean ± std", "IPOPT converged"], rows)
+          + "\nFor comparison (SPEC §9): IPOPT on the paper's steady trot took A 28, B 26, C 19, D 6 iterations.\n")
+    return {"parts": {"g": md}, "data": data}
+
+
+def sec_peak(sz: Sizes) -> dict:
+    """(h) matmul peak (float64 and float32)."""
+    from benchmarks import _machine
+
+    out = {}
+    for dt in ("float64", "float32"):
+        log(f"  [peak] {dt} matmul n={sz.peak_n}")
+        out[dt] = _machine.peak_gflops(dt, n=sz.peak_n, repeats=5)
+    return {"parts": {}, "data": out}
+
+
+SECTIONS = {}
+
+
+def _register():
+    for gait, N, K in LATENCY_CONFIGS:
+        SECTIONS[f"latency:{gait}"] = (lambda sz, g=gait, n=N, k=K: sec_latency(sz, g, n, k), True)
+        SECTIONS[f"throughput:{gait}"] = (lambda sz, g=gait, n=N, k=K: sec_throughput(sz, g, n, k), True)
+    SECTIONS["float32"] = (sec_float32, False)
+    for gait in STUDY_GAITS:
+        SECTIONS[f"convergence:{gait}"] = (lambda sz, g=gait: sec_convergence(sz, g), True)
+    SECTIONS["horizon"] = (sec_horizon, True)
+    SECTIONS["cases"] = (sec_cases, True)
+    SECTIONS["peak"] = (sec_peak, True)
+
+
+_register()
+
+
+# ---------------------------------------------------------------------------
+# Child entry and parent orchestration
+# ---------------------------------------------------------------------------
+
+
+def run_child(name: str, quick: bool, out_path: str) -> int:
+    fn, x64 = SECTIONS[name]
+    import jax
+
+    jax.config.update("jax_enable_x64", x64)
+    sz = QUICK if quick else FULL
+    t0 = time.perf_counter()
+    try:
+        res = fn(sz)
+        res["ok"] = True
+    except Exception:  # noqa: BLE001
+        res = {"ok": False, "error": traceback.format_exc(), "parts": {}, "data": {}}
+    res["elapsed_s"] = time.perf_counter() - t0
+    res["x64"] = bool(jax.config.jax_enable_x64)
+    with open(out_path, "w", encoding="utf-8") as fh:
+        json.dump(res, fh, default=_json_default)
+    return 0
+
+
+def run_section(name: str, quick: bool, timeout: float, retries: int = 1) -> dict:
+    for attempt in range(retries + 1):
+        with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as fh:
+            path = fh.name
+        cmd = [sys.executable, str(pathlib.Path(__file__).resolve()), "--child", name, "--child-out", path]
+        if quick:
+            cmd.append("--quick")
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(cmd, stdout=sys.stderr, stderr=sys.stderr, start_new_session=True)
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, 9)
+            proc.wait()
+            log(f"== {name}: no result after {_fmt_s(timeout)} (killed; attempt {attempt + 1})")
+            res = {"ok": False, "error": f"timed out after {timeout:.0f} s (attempt {attempt + 1}); the XLA CPU "
+                                         "runtime has been seen to wedge in block_until_ready on this machine",
+                   "parts": {}, "data": {}, "elapsed_s": time.perf_counter() - t0}
+            os.unlink(path)
+            continue
+        try:
+            with open(path, encoding="utf-8") as fh:
+                res = json.load(fh)
+        except (OSError, json.JSONDecodeError):
+            res = {"ok": False, "error": f"child exited with code {proc.returncode} and wrote no result",
+                   "parts": {}, "data": {}, "elapsed_s": time.perf_counter() - t0}
+        finally:
+            if os.path.exists(path):
+                os.unlink(path)
+        res["attempts"] = attempt + 1
+        return res
+    res["attempts"] = retries + 1
+    return res
+
+
+def _machine_md(info: dict, quick: bool, sz: Sizes) -> str:
+    rows = [[k, "–" if v is None else str(v)] for k, v in info.items()]
+    return (("**QUICK RUN — smaller problem counts; not the project's reported figures.**\n\n" if quick else "")
+            + table(["item", "value"], rows)
+            + "\nThreads: XLA's CPU client uses one intra-op thread per usable core (above) unless XLA_FLAGS "
+              "says otherwise; the thread count each section's process had after its solves is in its table. "
+              "IPOPT runs single-threaded (MUMPS, no OpenMP); OpenBLAS (SciPy, jaxlib's LAPACK calls) as "
+              "OPENBLAS_NUM_THREADS above (the script sets 1 unless given). float64 unless stated (x64 on); section (c) "
+              "runs in a process with x64 off.\n\n"
+            + f"Sizes: {dataclasses.asdict(sz)}\n\n")
+
+
+def build_report(results: dict, info: dict, quick: bool, sz: Sizes, started: str, total_s: float) -> str:
+    out = [f"# jaxmpc solver benchmark\n\nWritten by `benchmarks/solve.py{' --quick' if quick else ''}` on "
+           f"{started} (total {_fmt_s(total_s)}). Do not edit by hand.\n\n"
+           "Timings are wall times of compiled calls with compilation excluded (reported separately), "
+           "`block_until_ready` after each; problems are `jaxmpc.scenario_problem(gait, speed, yaw_rate, phase, "
+           "seed)` draws (perturbed roll/pitch ±0.3 rad, horizontal velocity ±0.5 m/s, height ±0.05 m). "
+           f"Converged means violation ≤ {VIOL_TOL:g} (SI) and stationarity ≤ {STAT_TOL:g}.\n\n",
+           "## Machine and versions\n\n", _machine_md(info, quick, sz)]
+
+    def failures(prefix):
+        txt = ""
+        for name, res in results.items():
+            if name.startswith(prefix) and not res.get("ok"):
+                txt += f"**{name} failed** (attempts {res.get('attempts')}):\n\n```\n{res.get('error')}\n```\n\n"
+        return txt
+
+    def parts(prefix, key):
+        return "".join(res.get("parts", {}).get(key, "") for name, res in results.items() if name.startswith(prefix))
+
+    out.append("## (a) Single-solve latency (float64)\n\nOne problem per call of the jitted `solve`, each call a "
+               "different problem; cold starts from the case-D seed (`seed_guess`: states at x_d, f_ref, r_ref). "
+               "Warm: the similar problem (same gait/phase/command, measured state moved by up to 5 mm, 0.02 rad, "
+               "0.05 m/s, 0.05 rad/s) started from the previous problem's solution.\n\n")
+    out.append(parts("latency:", "a") + failures("latency:"))
+    out.append("## (b) Batched throughput (float64, `jit(vmap(solve))`)\n\nA vmapped while loop runs until its "
+               "slowest member stops, so a batch costs its worst member's iterations.\n\n")
+    out.append(parts("throughput:", "b") + failures("throughput:"))
+    out.append("## (c) float32\n\nSame solver and tolerances in a process with x64 off (problems built in float32).\n\n")
+    out.append(parts("float32", "c") + failures("float32"))
+    out.append("## (d) Peers on the same problems: IPOPT and SLSQP\n\nIPOPT: CasADi, exact Hessian, tol 1e-6, "
+               "NLP built once per problem structure (`benchmarks/peers.py`), timed around the solver call; "
+               "SLSQP: SciPy with JAX-jitted functions and Jacobians, redundant rows removed (the paper's fmincon "
+               "stand-in). Both cold from the case-D seed.\n\n")
+    out.append(parts("latency:", "d"))
+    out.append("## (e) Convergence over perturbed problems\n\n")
+    lines = [r["data"]["line"] for n, r in results.items() if n.startswith("convergence:") and r.get("ok")]
+    if lines:
+        rows = []
+        for ln in lines:
+            rows.append([ln["gait"], ln["N"], ln["n"], f"{ln['converged']}/{ln['n']} ({100 * ln['converged'] / ln['n']:.0f}%)",
+                         fmt(ln["mean_iters"]), ln["status"], ln.get("ipopt_converged", "–"), ln.get("both", "–"),
+                         ln.get("agree", "–"), ln.get("lower", "–"), ln.get("higher", "–"), f"{ln['batch_s']:.1f}"])
+        out.append("Speeds U(0, 2.5) m/s, yaw rates U(−1.5, 1.5) rad/s, every phase, K = 4, the gait's N; "
+                   "`solve_problem` on the whole batch (default options).\n\n"
+                   + table(["gait", "N", "problems", "jaxmpc converged", "mean iters", "statuses", "IPOPT converged",
+                            "both converged", f"agree ≤ {AGREE_RTOL:g}", "jaxmpc lower", "jaxmpc higher",
+                            "batch wall s (incl. compile)"], rows) + "\n")
+    out.append(parts("convergence:", "e_fail") + failures("convergence:"))
+    out.append("## (f) Horizon scaling (trot, K = 4, single solves)\n\n")
+    out.append(parts("horizon", "f") + failures("horizon"))
+    out.append("## (g) Table III seeds, cases A–D (trot)\n\n")
+    out.append(parts("cases", "g") + failures("cases"))
+    out.append("## (h) Peak and achieved floating-point rate\n\n")
+    try:
+        out.append(_flops_md(results))
+    except Exception:  # noqa: BLE001
+        out.append(f"```\n{traceback.format_exc()}```\n")
+    out.append(failures("peak"))
+    out.append("## Section run log\n\n" + table(
+        ["section", "ok", "attempts", "wall s"],
+        [[n, "yes" if r.get("ok") else "no", r.get("attempts"), f"{r.get('elapsed_s', 0):.0f}"] for n, r in results.items()]))
+    return "".join(out)
+
+
+def _flops_md(results) -> str:
+    peak = results.get("peak", {}).get("data", {}) if results.get("peak", {}).get("ok") else {}
+    p64 = peak.get("float64")
+    lines = [f"Matmul peak (jit, n = 2048, best of 5): float64 **{fmt(p64)} GFLOP/s**, float32 "
+             f"**{fmt(peak.get('float32'))} GFLOP/s**.\n\n"
+             "FLOPs per solve are estimated from XLA's `cost_analysis()` of the compiled solve, which counts a "
+             "while-loop body once: F ≈ F_XLA × (iterations + 1) (for a batch: the slowest member's loop count, "
+             "which every member pays under vmap). This is an estimate: the code outside the loop is counted once "
+             "per step, and XLA does not count custom calls — the single solve factorises with LAPACK (not "
+             "counted), a batch with jaxmpc's blocked Cholesky in plain XLA ops (counted), so per-problem counts "
+             "differ between the two modes.\n\n"]
+    rows = []
+    for name, res in results.items():
+        d = res.get("data", {})
+        if name.startswith("latency:") and res.get("ok") and not d.get("flops_body"):
+            rows.append([d.get("label"), "single solve", "n/a (no XLA flop count)", "", "", ""])
+        if name.startswith("latency:") and res.get("ok") and d.get("flops_body"):
+            it = stats([r["iterations"] for r in d["cold"]])["mean"]
+            med = stats([r["time_s"] for r in d["cold"]])["median"]
+            f = d["flops_body"] * (it + 1)
+            rows.append([d["label"], "single solve", fmt(d["flops_body"] / 1e6), fmt(f / 1e6),
+                         fmt(f / med / 1e9), f"{100 * f / med / 1e9 / p64:.2f}%" if p64 else "–"])
+        if name.startswith("throughput:") and res.get("ok"):
+            for r in d.get("rows", []):
+                if not r.get("flops_body"):
+                    rows.append([d.get("label"), f"batch {r.get('batch')}", "n/a (no XLA flop count)", "", "", ""])
+                if r.get("flops_body"):
+                    f = r["flops_body"] * (r["max_iterations"] + 1)  # whole batch, slowest member's loop
+                    rate = f * r["solves_per_s_median"] / r["batch"]
+                    rows.append([d["label"], f"batch {r['batch']}", fmt(r["flops_body"] / 1e6 / r["batch"]),
+                                 fmt(f / 1e6 / r["batch"]), fmt(rate / 1e9),
+                                 f"{100 * rate / 1e9 / p64:.2f}%" if p64 else "–"])
+    lines.append(table(["problem", "mode", "XLA MFLOP per step (per problem)", "est. MFLOP per solve",
+                        "achieved GFLOP/s", "of float64 peak"], rows))
+    return "".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="smaller problem counts, batches up to 256")
+    ap.add_argument("--out", default=None, help="results file (default benchmarks/RESULTS.md; "
+                                                "with --quick <tmp>/RESULTS_quick.md)")
+    ap.add_argument("--sections", default=None, help="comma-separated subset of: " + ", ".join(SECTIONS))
+    ap.add_argument("--section-timeout", type=float, default=None, help="seconds per section process")
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--child-out", default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.child:
+        return run_child(args.child, args.quick, args.child_out)
+
+    # Small dense linear algebra (SciPy's SLSQP and trust-constr, jaxlib's LAPACK
+    # calls for one problem, IPOPT) runs faster and far less noisily with one
+    # OpenBLAS thread on a shared 2-core machine; section processes inherit this.
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from benchmarks import _machine
+
+    sz = QUICK if args.quick else FULL
+    out = pathlib.Path(args.out) if args.out else (
+        pathlib.Path(tempfile.gettempdir()) / "RESULTS_quick.md" if args.quick else ROOT / "benchmarks" / "RESULTS.md")
+    names = list(SECTIONS) if not args.sections else [s.strip() for s in args.sections.split(",") if s.strip()]
+    unknown = [n for n in names if n not in SECTIONS]
+    if unknown:
+        ap.error(f"unknown sections: {unknown}")
+    timeout = args.section_timeout or sz.section_timeout
+    info = _machine.machine_info()
+    started = time.strftime("%Y-%m-%d %H:%M:%S %Z")
+    log(f"jaxmpc solver benchmark ({'quick' if args.quick else 'full'}): {len(names)} sections -> {out}")
+    results = {}
+    t_all = time.perf_counter()
+    for k, name in enumerate(names):
+        el = time.perf_counter() - t_all
+        eta = el / k * (len(names) - k) if k else float("nan")
+        log(f"== [{k + 1}/{len(names)}] {name}  (elapsed {_fmt_s(el)}, ETA {_fmt_s(eta)})")
+        results[name] = run_section(name, args.quick, timeout)
+        res = results[name]
+        log(f"== {name}: {'ok' if res.get('ok') else 'FAILED'} in {_fmt_s(res.get('elapsed_s', 0))}")
+        if not res.get("ok"):
+            log(res.get("error", "")[-2000:])
+        # Write after every section, so an interrupted run still leaves its figures.
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(build_report(results, info, args.quick, sz, started, time.perf_counter() - t_all),
+                       encoding="utf-8")
+    log(f"wrote {out} ({_fmt_s(time.perf_counter() - t_all)})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
