@@ -24,8 +24,11 @@ solver serves every gait and phase with the same number of stages.
 over reverse through the rollout), factorised by one dense Cholesky per
 iteration and reused for predictor and corrector.  Where ``∇²L`` is not
 positive definite (far from a solution the bilinear ``r × f`` terms can make
-it indefinite) a multiple of the identity is added, the smallest of a fixed
-ladder that makes the factorisation succeed.  Interior point rather than
+it indefinite), or where its direction runs straight into the bounds, the
+Gauss–Newton matrix (``∇²L`` less the costate-weighted dynamics curvature,
+positive semi-definite and scaled like the problem) gives the direction.
+Steps are accepted by a one-point filter (reduce the infeasibility or pass
+an Armijo test on the barrier objective).  Interior point rather than
 augmented Lagrangian: the iteration count barely depends on how many
 friction/reach constraints are active, which keeps a batch in step (a vmapped
 loop runs as long as its slowest member); exact Hessian rather than
