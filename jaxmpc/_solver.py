@@ -20,8 +20,8 @@ solver serves every gait and phase with the same number of stages.
 
 **Algorithm.**  Mehrotra predictor–corrector primal-dual interior point on
 ``min f(z) s.t. g(z) + s = 0, s ≥ 0``.  Newton matrix
-``M = ∇²L + J_gᵀ diag(λ/s) J_g`` with the exact Lagrangian Hessian (forward
-over reverse through the rollout), factorised by one dense Cholesky per
+``M = ∇²L + J_gᵀ diag(λ/s) J_g`` with the exact Lagrangian Hessian (condensed
+from per-stage derivatives), factorised by one dense Cholesky per
 iteration and reused for predictor and corrector.  Where ``∇²L`` is not
 positive definite (far from a solution the bilinear ``r × f`` terms can make
 it indefinite), or where its direction runs straight into the bounds, the
