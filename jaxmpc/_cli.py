@@ -111,6 +111,8 @@ def _add_run(sub) -> None:
     p.add_argument("--duration", type=float, default=5.0, help="simulated time, s")
     p.add_argument("--push", action="append", default=[], metavar="T:JX,JY,JZ",
                    help="impulse (N s) at the first phase start at or after time T (s); repeatable")
+    p.add_argument("--lever-arm", choices=("paper", "midpoint"), default="paper",
+                   help="lever arms of the MPC model: eq. (9) as printed, or the midpoint arm of SPEC §3")
     p.add_argument("--out", default="out", help="output folder")
     p.add_argument("--no-gif", action="store_true", help="skip the animation")
 
@@ -126,7 +128,11 @@ def _parse_push(text: str):
         raise ValueError(f"--push must look like T:JX,JY,JZ (e.g. 2.0:-23.1,8.25,0), got {text!r}") from None
 
 
+_ARM_LAG = {"paper": 0.0, "midpoint": 0.5}
+
+
 def _cmd_run(args) -> int:
+    import dataclasses
     import json
     import math
     import os
@@ -141,9 +147,10 @@ def _cmd_run(args) -> int:
     pushes = [_parse_push(p) for p in args.push]
     scenario = standing_start(gait, args.speed, yaw_rate=args.yaw_rate,
                               pushes=make_pushes([t for t, _ in pushes], [j for _, j in pushes]) if pushes else None)
+    scenario = scenario._replace(model=dataclasses.replace(scenario.model, arm_lag=_ARM_LAG[args.lever_arm]))
     config = LoopConfig(n_phases=gait.n_phases, divisions=4, duration=args.duration)
-    print(f"jaxmpc run: {gait.name} at {args.speed} m/s, yaw rate {args.yaw_rate} rad/s, {args.duration} s "
-          f"(compiling, then simulating) ...", flush=True)
+    print(f"jaxmpc run: {gait.name} at {args.speed} m/s, yaw rate {args.yaw_rate} rad/s, {args.duration} s, "
+          f"{args.lever_arm} lever arm (compiling, then simulating) ...", flush=True)
     rollout = simulate(scenario, config, timing="per_solve")
     s = summary(rollout)
     os.makedirs(args.out, exist_ok=True)

@@ -26,7 +26,7 @@ _KEY = {"mass": "m", "fixed": "foothold_fixed"}
 _REQUIRED = ("x0", "xd", "uref", "Q", "R", "QT", "dt", "contact", "link", "psi_d", "hips",
              "footholds", "foothold_fixed", "m", "inertia", "gravity", "mu", "lmax")
 # Optional problem fields; NaN is allowed in the two marked ones (swing stages).
-_OPTIONAL = ("pref", "commands", "t_nodes", "touchdown_rel", "phase_id")
+_OPTIONAL = ("pref", "commands", "t_nodes", "touchdown_rel", "phase_id", "arm_lag")
 _NAN_OK = {"pref", "touchdown_rel"}
 _BOOL = {"contact", "link", "foothold_fixed"}
 
@@ -53,7 +53,7 @@ def _shapes(T: int) -> dict[str, tuple[int, ...]]:
         "dt": (T,), "contact": (T, 4), "link": (T - 1, 4), "psi_d": (T,), "hips": (4, 3),
         "footholds": (4, 3), "foothold_fixed": (4,), "m": (), "inertia": (3,), "gravity": (3,),
         "mu": (), "lmax": (), "pref": (T, 4, 3), "commands": (T, 3), "t_nodes": (T + 1,),
-        "touchdown_rel": (T, 4), "phase_id": (T,),
+        "touchdown_rel": (T, 4), "phase_id": (T,), "arm_lag": (),
     }
 
 

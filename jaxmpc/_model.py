@@ -73,13 +73,20 @@ def continuous_dynamics(x, u, mass, inertia, gravity):
     return jnp.concatenate([x[6:9], x[9:12], f / mass + gravity, tau / inertia])
 
 
-def discrete_dynamics(x, u, dt, mass, inertia, gravity):
+def discrete_dynamics(x, u, dt, mass, inertia, gravity, arm_lag=0.0):
     """One step of the discrete model, eqs. (9)–(10).
 
     ``x̂_{i+1} = A_i x̂_i + B_i ĥ(x̂_i, û_i) + d_i`` with
     ``A_i = [[I₆, Δt I₆], [0, I₆]]``, ``B_i = [[Δt²/2 𝕀⁻¹], [Δt 𝕀⁻¹]]``,
     ``𝕀 = diag(m I₃, Ī)``, ``d_i = [Δt²/2 a_g; Δt a_g]``, ``a_g = (g, 0)``.
     A stage with ``Δt = 0`` (horizon padding) is the identity.
+
+    ``arm_lag`` selects where in the division the lever arms of (5) are
+    taken.  The paper's form (``0``) holds ``r_ij`` over the division while
+    the true foot is world-fixed, so the arm shrinks by about ``ṗ Δt/2``
+    (SPEC §3: a trot settles nose-down in proportion to ``v Δt``).  With
+    ``0.5`` the torque uses the midpoint arm ``r_ij − ṗ_i Δt_i/2``, which
+    removes most of that artefact; the net force is unchanged.
 
     Args:
         x: (12,) state.
@@ -88,11 +95,15 @@ def discrete_dynamics(x, u, dt, mass, inertia, gravity):
         mass: () kg.
         inertia: (3,) principal moments, kg m².
         gravity: (3,) m/s².
+        arm_lag: () fraction of Δt at which the arm is taken (0: eq. (9) as
+            printed; 0.5: midpoint arm).
 
     Returns:
         (12,) next state.
     """
-    f, tau = wrench(x, u)
+    r, forces = split_input(u)
+    r = r - (arm_lag * dt) * x[None, 6:9]  # lever arm at t_i + arm_lag·Δt_i (foot world-fixed)
+    f, tau = wrench(x, jnp.stack([r, forces], axis=1).reshape(24))
     acc = jnp.concatenate([f / mass + gravity, tau / inertia])  # 𝕀⁻¹ ĥ + a_g
     pos, vel = x[:6], x[6:]
     return jnp.concatenate([pos + dt * vel + 0.5 * dt**2 * acc, vel + dt * acc])

@@ -43,6 +43,10 @@ class Params:
         z0: nominal CoM height, m.
         fall_height: a body below this height has fallen, m (SPEC §2).
         fall_angle: |roll| or |pitch| above this has fallen, rad (SPEC §2).
+        arm_lag: where in a division the MPC's lever arms are taken, as a
+            fraction of Δt: 0 is eq. (9) as printed (the default), 0.5 the
+            midpoint arm ``r − ṗ Δt/2`` of SPEC §3, which removes most of the
+            nose-down artefact at speed.  Only the control model reads it.
     """
 
     mass: float = 33.0
@@ -56,6 +60,7 @@ class Params:
     z0: float = 0.45
     fall_height: float = 0.15
     fall_angle: float = 1.0
+    arm_lag: float = 0.0
 
 
 def hip_offsets(params: Params):
@@ -135,6 +140,8 @@ def validate_params(params: Params) -> Params:
     g = np.asarray(params.gravity, dtype=np.float64)
     if not np.all(np.isfinite(g)) or math.isclose(float(np.linalg.norm(g)), 0.0):
         raise ValueError(f"params.gravity must be finite and non-zero, got {params.gravity!r}")
+    if np.shape(params.arm_lag) != () or not 0.0 <= float(params.arm_lag) <= 1.0:
+        raise ValueError(f"params.arm_lag must be a scalar in [0, 1], got {params.arm_lag!r}")
     return params
 
 

@@ -80,6 +80,8 @@ class Problem(NamedTuple):
         t_nodes: (T+1,) node times, s, or None.
         touchdown_rel: (T, 4) touchdown time of each stage's stance, s, or None.
         phase_id: (T,) gait phase per stage (-1 padding), or None.
+        arm_lag: () lever-arm timing of the dynamics (``Params.arm_lag``;
+            0 = eq. (9) as printed), or None for 0.
     """
 
     x0: jnp.ndarray
@@ -105,6 +107,7 @@ class Problem(NamedTuple):
     t_nodes: jnp.ndarray | None = None
     touchdown_rel: jnp.ndarray | None = None
     phase_id: jnp.ndarray | None = None
+    arm_lag: jnp.ndarray | None = None
 
     @property
     def n_stages(self) -> int:
@@ -168,8 +171,14 @@ def dynamics_defects(problem: Problem, X, U):
     Returns:
         (T, 12) ``x̂_{i+1} − A_i x̂_i − B_i ĥ(x̂_i, û_i) − d_i``.
     """
-    step = jax.vmap(discrete_dynamics, in_axes=(0, 0, 0, None, None, None))
-    return X[1:] - step(X[:-1], U, problem.dt, problem.mass, problem.inertia, problem.gravity)
+    step = jax.vmap(discrete_dynamics, in_axes=(0, 0, 0, None, None, None, None))
+    return X[1:] - step(X[:-1], U, problem.dt, problem.mass, problem.inertia, problem.gravity,
+                        arm_lag_of(problem))
+
+
+def arm_lag_of(problem: Problem):
+    """The problem's lever-arm timing (``Problem.arm_lag``; 0 when None)."""
+    return 0.0 if problem.arm_lag is None else problem.arm_lag
 
 
 def _feet(X, U):
@@ -295,6 +304,7 @@ def build_problem_traced(x0, footholds, table: GaitTable, phase_index, commands,
         t_nodes=hz.t_nodes.astype(dtype),
         touchdown_rel=hz.touchdown_rel.astype(dtype),
         phase_id=hz.phase_id,
+        arm_lag=jnp.asarray(params.arm_lag, dtype),
     )
 
 

@@ -60,7 +60,7 @@ from jax import lax
 
 from jaxmpc import _linalg
 from jaxmpc._model import discrete_dynamics
-from jaxmpc._problem import Problem, max_violation, objective
+from jaxmpc._problem import Problem, arm_lag_of, max_violation, objective
 from jaxmpc._rotations import rot_z
 
 __all__ = ["Guess", "Layout", "SolverOptions", "Solution", "Status", "layout", "required_sizes", "solve",
@@ -258,7 +258,8 @@ def _decode(z, problem: Problem, lay: Layout):
         foot_i, f_i, r_ref_i, contact_i, dt_i = inp
         r = jnp.where(contact_i[:, None], foot_i - x[None, :3], r_ref_i)
         u = jnp.stack([r, f_i], axis=1).reshape(24)
-        x_next = discrete_dynamics(x, u, dt_i, problem.mass, problem.inertia, problem.gravity)
+        x_next = discrete_dynamics(x, u, dt_i, problem.mass, problem.inertia, problem.gravity,
+                                   arm_lag_of(problem))
         return x_next, (x_next, u)
 
     _, (X, U) = lax.scan(stage, problem.x0, (foot, F, r_ref, problem.contact, problem.dt), unroll=_UNROLL)
@@ -347,7 +348,8 @@ def _stage_cost(x, v, d: _StageData, problem: Problem):
 
 
 def _stage_next(x, v, d: _StageData, problem: Problem):
-    return discrete_dynamics(x, _stage_input(x, v, d), d.dt, problem.mass, problem.inertia, problem.gravity)
+    return discrete_dynamics(x, _stage_input(x, v, d), d.dt, problem.mass, problem.inertia, problem.gravity,
+                             arm_lag_of(problem))
 
 
 def _stage_reach(x, v, d: _StageData, problem: Problem):

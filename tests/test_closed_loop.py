@@ -169,6 +169,29 @@ def test_no_recompile_for_new_data(trot, pushed):
     assert not summary(again)["fallen"]
 
 
+def test_midpoint_arm_levels_the_trot(trot):
+    """SPEC §3: the midpoint arm (``Params.arm_lag = 0.5``) removes most of the nose-down pitch.
+
+    ``arm_lag`` is data, so the same compiled loop runs it.  Measured at 1 m/s
+    (3 s, pitch at phase starts after 1 s): paper arm ≈ 0.1 rad, midpoint ≈ 0.01.
+    """
+    size = _closed_loop_jit._cache_size()
+    scenario = _scenario(1.0)
+    scenario = scenario._replace(model=dataclasses.replace(scenario.model, arm_lag=0.5))
+    mid = simulate(scenario, CONFIG)
+    assert _closed_loop_jit._cache_size() == size
+    s = summary(mid)
+    assert not s["fallen"] and s["mean_speed_error"] <= SPEED_TOL
+
+    def steady_pitch(r):
+        keep = np.asarray(r.log.time) >= 1.0
+        return float(np.mean(np.asarray(r.log.measured)[keep, 4]))
+
+    paper = steady_pitch(trot)
+    assert 0.04 < paper < 0.25  # SPEC §3 measured 6.7° = 0.117 rad
+    assert abs(steady_pitch(mid)) < 0.3 * paper
+
+
 def _split_iterations(rollout: Rollout):
     """(rollout without the solver iteration counts, those counts)."""
     counts = {k: np.asarray(getattr(rollout.stats, k)) for k in ITERATION_LEAVES}

@@ -132,3 +132,40 @@ def test_model_error_grows_with_roll_and_pitch():
     tau = R.T @ sum(skew(jnp.asarray(r[j])) @ f[j] for j in range(4))
     _, _, tw = _truth_rates(euler, w, r, f)
     np.testing.assert_allclose(tw, (np.asarray(tau) - np.cross(w, I * w)) / I, rtol=1e-10)
+
+
+def test_midpoint_arm_removes_most_of_the_lever_arm_artefact():
+    """SPEC §3: with world-fixed feet the truth arm shrinks by ≈ ṗΔt/2 over a division.
+
+    One K = 4 trot division at 1 m/s (level, feet on a diagonal pair) run in the
+    truth model (RK4, 1 ms) against one step of (9): the pitch-rate error of the
+    paper's arm is first order in v·Δt; the midpoint arm (``arm_lag = 0.5``)
+    leaves only a second-order remainder, so it must be far smaller.
+    """
+    from jaxmpc._simulator import simulate_division
+
+    dt, v = 0.0625, 1.0
+    p0 = np.array([0.0, 0.0, 0.45])
+    feet = np.array([[0.35, -0.1, 0.0], [0.35, 0.1, 0.0], [-0.35, -0.1, 0.0], [-0.35, 0.1, 0.0]])
+    contact = np.array([1.0, 0.0, 0.0, 1.0])  # trot pair FR + HL
+    f = np.zeros((4, 3))
+    f[[0, 3], 2] = M * 9.81 / 2
+    f[0, 0], f[3, 0] = 5.0, 5.0
+    state = truth_state(jnp.asarray(p0), jnp.zeros(3), jnp.array([v, 0.0, 0.0]), jnp.zeros(3))
+    end = simulate_division(state, jnp.asarray(feet), jnp.asarray(f), jnp.asarray(contact), dt, PARAMS,
+                            n_substeps=63).state
+    r = np.where(contact[:, None] > 0, feet - p0, [0.0, 0.0, -0.45])
+    x = jnp.concatenate([jnp.asarray(p0), jnp.zeros(3), jnp.array([v, 0.0, 0.0]), jnp.zeros(3)])
+    u = jnp.asarray(np.stack([r, f], 1).reshape(24))
+    err = {}
+    for lag in (0.0, 0.5):
+        nxt = discrete_dynamics(x, u, dt, M, jnp.asarray(I), jnp.asarray(G), lag)
+        err[lag] = abs(float(nxt[10]) - float(end.w[1]))
+    # paper arm: Δω_y ≈ Δt · (v Δt/2) Σf_z / Iyy (first order); observed ≈ 0.2 rad/s
+    expected = dt * (v * dt / 2) * M * 9.81 / I[1]
+    assert 0.7 * expected < err[0.0] < 1.3 * expected
+    assert err[0.5] < 0.05 * err[0.0]
+    # the net force and hence the CoM motion are unchanged by the arm timing
+    a = discrete_dynamics(x, u, dt, M, jnp.asarray(I), jnp.asarray(G), 0.0)
+    b = discrete_dynamics(x, u, dt, M, jnp.asarray(I), jnp.asarray(G), 0.5)
+    np.testing.assert_array_equal(np.asarray(a)[[0, 1, 2, 6, 7, 8]], np.asarray(b)[[0, 1, 2, 6, 7, 8]])

@@ -1,6 +1,7 @@
 """The interior-point solver (issue: solver) against closed forms, references and peers."""
 
 import dataclasses
+import zlib
 
 import jax
 import jax.numpy as jnp
@@ -124,7 +125,7 @@ def test_perturbed_problems_agree_with_trust_constr(gait):
     """≥ 10 perturbed problems per gait converge; objectives match SciPy trust-constr."""
     from benchmarks.peers import solve_trust_constr
 
-    rng = np.random.default_rng(hash(gait) % 2**32)
+    rng = np.random.default_rng(zlib.crc32(gait.encode()))  # str hash() is salted per process
     n_ph = int(jaxmpc.gait_table(gait).n_phases)
     problems = [jaxmpc.scenario_problem(gait, rng.uniform(0, 2.5), rng.uniform(-1.5, 1.5),
                                         phase_index=int(rng.integers(n_ph)), seed=200 + k) for k in range(10)]
