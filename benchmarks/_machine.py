@@ -126,3 +126,31 @@ def peak_gflops(dtype, n: int = 2048, repeats: int = 5) -> float:
             times.append(time.perf_counter() - t0)
     best = min(times)
     return 2.0 * n**3 / best / 1e9
+
+
+def machine_table(info: dict) -> str:
+    """``machine_info()`` as a two-column Markdown table."""
+    rows = "".join(f"| {k} | {'–' if v is None else v} |\n" for k, v in info.items())
+    return "| item | value |\n| --- | --- |\n" + rows
+
+
+def write_section(path, name: str, text: str) -> None:
+    """Put ``text`` into ``path`` between ``<!-- begin NAME -->`` and ``<!-- end NAME -->``.
+
+    Each benchmark script owns one section of ``benchmarks/RESULTS.md``: a run
+    replaces its own section and leaves the others as they were (a new section
+    is appended).
+    """
+    import pathlib
+
+    path = pathlib.Path(path)
+    begin, end = f"<!-- begin {name} -->", f"<!-- end {name} -->"
+    block = f"{begin}\n{text.rstrip()}\n{end}\n"
+    old = path.read_text(encoding="utf-8") if path.exists() else ""
+    if begin in old and end in old:
+        head, rest = old.split(begin, 1)
+        tail = rest.split(end, 1)[1].lstrip("\n")
+        new = head + block + ("\n" + tail if tail else "")
+    else:
+        new = (old.rstrip() + "\n\n" if old.strip() else "") + block
+    path.write_text(new, encoding="utf-8")

@@ -521,6 +521,11 @@ def _peers_block(problems, cold, label, sz: Sizes):
     return "\n".join(lines) + "\n", data
 
 
+def _repeats(sz: Sizes, batch: int) -> int:
+    """Timed repeats of a batch: fewer for the largest batches (each call takes tens of seconds)."""
+    return sz.repeats if batch <= 256 else min(sz.repeats, 3 if batch <= 1024 else 2)
+
+
 def sec_throughput(sz: Sizes, gait: str, N: int, K: int) -> dict:
     """(b) batched throughput of jit(vmap(solve))."""
     jax, _, _, S = _jax()
@@ -544,8 +549,9 @@ def sec_throughput(sz: Sizes, gait: str, N: int, K: int) -> dict:
             out = compiled(P, G)
             jax.block_until_ready(out)
             times = []
-            prog = Progress(f"throughput {label} batch {B}", sz.repeats)
-            for _ in range(sz.repeats):
+            reps = _repeats(sz, B)
+            prog = Progress(f"throughput {label} batch {B}", reps)
+            for _ in range(reps):
                 t0 = time.perf_counter()
                 out = compiled(P, G)
                 jax.block_until_ready(out)
@@ -565,7 +571,7 @@ def sec_throughput(sz: Sizes, gait: str, N: int, K: int) -> dict:
         except Exception:  # noqa: BLE001
             rows.append([B, "", "", "failed", traceback.format_exc().splitlines()[-1][:120], "", "", "", ""])
     md = (f"#### {label} (slots S = {options.max_slots}, footholds P = {options.max_footholds}; "
-          f"{sz.repeats} timed repeats per batch)\n\n"
+          f"timed repeats per batch: {', '.join(f'{b}: {_repeats(sz, b)}' for b in sz.batches)})\n\n"
           + table(["batch", "distinct problems", "compile s", "median ms / batch", "solves/s (median)",
                    "solves/s (min–max)", "loop iterations (slowest member)", "mean iterations", "converged"], rows)
           + "\n")
@@ -613,7 +619,7 @@ def sec_float32(sz: Sizes) -> dict:
                 compiled = batched.lower(P, G).compile()
                 jax.block_until_ready(compiled(P, G))
                 times = []
-                for _ in range(sz.repeats):
+                for _ in range(_repeats(sz, B)):
                     t0 = time.perf_counter()
                     jax.block_until_ready(compiled(P, G))
                     times.append(time.perf_counter() - t0)
@@ -1026,8 +1032,11 @@ def main(argv=None) -> int:
             log(res.get("error", "")[-2000:])
         # Write after every section, so an interrupted run still leaves its figures.
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(build_report(results, info, args.quick, sz, started, time.perf_counter() - t_all),
-                       encoding="utf-8")
+        text = build_report(results, info, args.quick, sz, started, time.perf_counter() - t_all)
+        if args.out or args.quick:
+            out.write_text(text, encoding="utf-8")
+        else:  # benchmarks/RESULTS.md holds one section per benchmark script
+            _machine.write_section(out, "solve", text)
     log(f"wrote {out} ({_fmt_s(time.perf_counter() - t_all)})")
     return 0
 

@@ -182,6 +182,26 @@ def _cmd_run(args) -> int:
     return 0
 
 
+def _add_reproduce(sub) -> None:
+    p = sub.add_parser("reproduce", help="reproduce the paper's Sec. IV: figures, results.json and a report")
+    p.add_argument("--out", default="reproduction", help="folder for figures and results.json")
+    p.add_argument("--doc", default=None, help="report path (default OUT/reproduction.md)")
+    p.add_argument("--quick", action="store_true", help="short durations (smoke run)")
+    p.add_argument("--only", action="append", default=None, metavar="NAME",
+                   help="run only this experiment (gaits, cases, push, ramp, turn); repeatable")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _cmd_reproduce(args) -> int:
+    from jaxmpc._reproduce import reproduce
+
+    doc = args.doc or f"{args.out}/reproduction.md"
+    reproduce(args.out, quick=args.quick, only=tuple(args.only) if args.only else None, doc=doc,
+              progress=not args.no_progress)
+    print(f"wrote {doc}, {args.out}/results.json and figures in {args.out}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the ``jaxmpc`` command line."""
     parser = argparse.ArgumentParser(prog="jaxmpc", description=__doc__.splitlines()[0])
@@ -190,12 +210,14 @@ def main(argv: list[str] | None = None) -> int:
     _add_problem(sub)
     _add_solve(sub)
     _add_run(sub)
+    _add_reproduce(sub)
     args = parser.parse_args(argv)
     import jax
 
     jax.config.update("jax_enable_x64", not args.float32)
     try:
-        return {"problem": _cmd_problem, "solve": _cmd_solve, "run": _cmd_run}[args.command](args)
+        return {"problem": _cmd_problem, "solve": _cmd_solve, "run": _cmd_run,
+                "reproduce": _cmd_reproduce}[args.command](args)
     except ValueError as err:
         print(f"jaxmpc {args.command}: error: {err}", file=sys.stderr)
         return 2

@@ -187,7 +187,7 @@ def plot_footfalls(rollouts, path, *, labels: Sequence[str] | None = None, param
     """
     if isinstance(rollouts, Mapping):
         labels, items = list(rollouts.keys()), [(r, index) for r in rollouts.values()]
-    elif isinstance(rollouts, (list, tuple)):
+    elif isinstance(rollouts, (list, tuple)) and not hasattr(rollouts, "stats"):  # a Rollout is a tuple too
         items = [(r, index) for r in rollouts]
     elif np.ndim(rollouts.stats.fallen) > 0 and index is None:
         items = [(rollouts, b) for b in range(np.shape(rollouts.stats.fallen)[0])]

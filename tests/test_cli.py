@@ -1,4 +1,4 @@
-"""The main job: ``jaxmpc run`` writes a summary, plots and an animation."""
+"""The main job: ``jaxmpc run`` writes a summary, plots and an animation; argument errors of the commands."""
 
 import json
 
@@ -26,6 +26,7 @@ def test_run_writes_summary_plots_and_gif(tmp_path, capsys):
     (["run", "--gait", "gallumph"], "unknown gait"),
     (["run", "--duration", "-1"], "duration"),
     (["run", "--push", "1.0:1,2"], "--push"),
+    (["reproduce", "--only", "fig12", "--no-progress"], "unknown experiments"),
 ])
 def test_run_bad_arguments(argv, match, capsys, tmp_path):
     assert main(argv + ["--out", str(tmp_path)]) == 2

@@ -64,3 +64,14 @@ def test_plot_errors(rollout, tmp_path):
         plot_footfalls([rollout], tmp_path / "x.png", labels=["a", "b"])
     assert not list(tmp_path.iterdir())
     assert np.asarray(rollout.log.time).shape == (12,)
+
+
+def test_footfall_plot_of_a_batch(rollout, tmp_path):
+    """A batched Rollout (itself a tuple) gives one panel per member."""
+    import jax
+
+    batch = jax.tree_util.tree_map(lambda a: np.stack([np.asarray(a)] * 3),
+                                   rollout._replace(wall_seconds=None, solve_seconds=None))
+    path = plot_footfalls(batch, tmp_path / "batch.png", labels=["a", "b", "c"])
+    fmt, size = _png_size(path)
+    assert fmt == "PNG" and size[0] > 2.5 * size[1]  # three panels side by side

@@ -1,0 +1,248 @@
+"""Closed-loop benchmark: simulated robot-seconds per wall second, batch 1 … 1024.
+
+Run from the repository root::
+
+    python benchmarks/closed_loop.py            # full run, writes its section of benchmarks/RESULTS.md
+    python benchmarks/closed_loop.py --quick    # batches up to 16, writes <tmp>/RESULTS_closed_loop_quick.md
+
+What is timed: ``jaxmpc.simulate_batch`` on a Monte-Carlo push sweep — trot,
+10 s per rollout, commanded speeds spread over 0.5–1.5 m/s, one push per
+rollout of up to 10 N s in a random horizontal direction at a random phase
+start in 2–8 s — with ``log="summary"`` (what a sweep keeps), compiled first,
+``block_until_ready`` after each call, repeated, median and spread reported.
+
+The solver's share: the same batch is run once more with full logs, every
+logged problem is rebuilt with its seed, and the vmapped solver is timed on
+each phase's batch of problems in turn; the sum over phases over the loop's
+time is the share.  IPOPT in the same loop (the peer): the batch-1 rollout's
+problems solved by IPOPT (CasADi, tol 1e-6, case-D seed), plus the loop's
+non-solver time, gives IPOPT's robot-s/s on one core in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+DURATION = 10.0  # s per rollout
+FULL_BATCHES = (1, 4, 16, 64, 256, 1024)
+QUICK_BATCHES = (1, 4, 16)
+SHARE_MAX_BATCH = 256  # the solver-share replay is skipped above this (it costs another full run)
+TARGET = 200.0  # robot-s/s (issue: 1,000 rollouts of 10 s in under a minute)
+MAX_REPEATS = 5
+REPEAT_BUDGET_S = 120.0  # stop repeating a batch size once this much time has been spent on it
+
+
+def log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def sweep(batch: int, seed: int = 0):
+    """The benchmark's batch of trot scenarios (speeds, pushes) as one stacked Scenario."""
+    import jaxmpc
+
+    rng = np.random.default_rng(seed)
+    scenarios = []
+    for _ in range(batch):
+        speed = rng.uniform(0.5, 1.5)
+        angle = rng.uniform(0, 2 * np.pi)
+        impulse = rng.uniform(0, 10.0) * np.array([np.cos(angle), np.sin(angle), 0.0])
+        t_push = rng.uniform(2.0, 8.0)
+        scenarios.append(jaxmpc.standing_start("trot", speed, pushes=jaxmpc.make_pushes([t_push], [impulse])))
+    return jaxmpc.stack_scenarios(scenarios)
+
+
+def _timed(fn, *args):
+    import jax
+
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    return time.perf_counter() - t0, out
+
+
+def measure_batch(batch: int, share: bool) -> dict:
+    """Time one batch size; optionally the solver's share of it."""
+    import jax
+
+    import jaxmpc
+    from jaxmpc._closed_loop import _closed_loop_batch_jit, _prepare, _replay_impl
+    from jaxmpc._solver import solve
+
+    scenario = sweep(batch)
+    config = jaxmpc.LoopConfig(duration=DURATION, log="summary")
+    scenario, config = _prepare(scenario, config, batched=True)
+    fn = lambda s: _closed_loop_batch_jit(s, config=config)  # noqa: E731
+    compile_s, out = _timed(fn, scenario)
+    times = []
+    spent = 0.0
+    while len(times) < MAX_REPEATS and (len(times) < 3 or spent < REPEAT_BUDGET_S) and spent < 3 * REPEAT_BUDGET_S:
+        t, out = _timed(fn, scenario)
+        times.append(t)
+        spent += t
+        if spent > REPEAT_BUDGET_S and len(times) >= 1 and batch >= 256:
+            break
+    s = jax.tree_util.tree_map(np.asarray, out.stats)
+    times = np.asarray(times)
+    med = float(np.median(times))
+    res = {
+        "batch": batch, "compile_s": compile_s, "repeats": len(times), "median_s": med,
+        "min_s": float(times.min()), "max_s": float(times.max()),
+        "robot_s_per_s": batch * DURATION / med, "fallen": int(s.fallen.sum()),
+        "solves": int(s.solves.sum()), "failures": int(s.failures.sum()),
+        "iterations_mean": float(s.iterations.sum() / max(s.solves.sum(), 1)),
+        "max_iterations": int(s.max_iterations.max()),
+    }
+    if share:
+        full_config = config.__class__(**{**config.__dict__, "log": "full", "log_plans": True})
+        rollout = jax.block_until_ready(_closed_loop_batch_jit(scenario, config=full_config))
+        replay = jax.jit(jax.vmap(lambda sc, lg: _replay_impl(sc, lg, full_config)))
+        problems, guesses = jax.block_until_ready(replay(scenario, rollout.log))
+        n = int(np.shape(rollout.log.time)[1])
+        if batch == 1:  # the loop of one rollout runs the unbatched solver (LAPACK), so time that
+            solve_b = jax.jit(lambda p, g: solve(p, config.solver, g))
+            pick = lambda tree, k: jax.tree_util.tree_map(lambda a: a[0, k], tree)  # noqa: E731
+        else:
+            solve_b = jax.jit(jax.vmap(lambda p, g: solve(p, config.solver, g)))
+            pick = lambda tree, k: jax.tree_util.tree_map(lambda a: a[:, k], tree)  # noqa: E731
+        items = [(pick(problems, k), pick(guesses, k)) for k in range(n)]
+        jax.block_until_ready(solve_b(*items[0]))  # compile
+        total = 0.0
+        for p, g in items:
+            t, _ = _timed(solve_b, p, g)
+            total += t
+        res["solver_s"] = total
+        res["solver_share"] = total / med
+        if batch == 1:
+            res["_problems"] = [jax.tree_util.tree_map(np.asarray, p) for p, _ in items]
+            res["_running"] = np.asarray(rollout.log.running)[0]
+    return res
+
+
+def ipopt_in_loop(problems, running, loop_s: float, solver_s: float) -> dict:
+    """IPOPT's robot-s/s if it replaced jaxmpc's solver in the batch-1 loop (same problems)."""
+    from benchmarks.peers import solve_ipopt
+
+    times, its, ok = [], [], 0
+    for p, run in zip(problems, running):
+        if not run:
+            continue
+        r = solve_ipopt(p)
+        times.append(r.time_s)
+        its.append(r.iterations)
+        ok += bool(r.success)
+    ipopt_s = float(np.sum(times))
+    loop = loop_s - solver_s + ipopt_s
+    return {"solves": len(times), "converged": ok, "ipopt_s": ipopt_s, "iterations_mean": float(np.mean(its)),
+            "median_ms": 1e3 * float(np.median(times)), "loop_s": loop, "robot_s_per_s": DURATION / loop}
+
+
+def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, started: str, total_s: float) -> str:
+    from benchmarks._machine import machine_table
+
+    lines = [
+        "# jaxmpc closed-loop benchmark", "",
+        f"Written by `benchmarks/closed_loop.py{' --quick' if quick else ''}` on {started} (total {total_s:.0f} s). "
+        "Do not edit by hand.", "",
+        f"Trot, {DURATION:g} s per rollout (40 solves), N = 2, K = 4, 1 ms RK4 truth steps, float64, seed D for "
+        "every solve, speeds 0.5–1.5 m/s, one push of up to 10 N s per rollout (a Monte-Carlo push sweep), "
+        "`log=\"summary\"`. Wall time of the compiled `simulate_batch` call (compile excluded, reported "
+        "separately), `block_until_ready`, repeated; spread is min–max over the repeats.", "",
+        "## Machine and versions", "",
+        "**QUICK RUN — small batches only; not the project's reported figures.**\n" if quick else "",
+        machine_table(info).rstrip(), "",
+        "## Robot-seconds per wall second", "",
+        f"Target: ≥ {TARGET:g} robot-s/s (1,000 rollouts of 10 s in under a minute).", "",
+        "| batch | robot-s/s | wall s median (min–max) | repeats | compile s | solver share | fallen | "
+        "failed solves | iterations mean (max) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in results:
+        share = f"{100 * r['solver_share']:.0f} %" if "solver_share" in r else "not measured"
+        lines.append(f"| {r['batch']} | {r['robot_s_per_s']:.1f} | {r['median_s']:.3f} ({r['min_s']:.3f}–"
+                     f"{r['max_s']:.3f}) | {r['repeats']} | {r['compile_s']:.1f} | {share} | {r['fallen']} | "
+                     f"{r['failures']} | {r['iterations_mean']:.2f} ({r['max_iterations']}) |")
+    best = max(results, key=lambda r: r["robot_s_per_s"])
+    lines += ["", f"Best: {best['robot_s_per_s']:.1f} robot-s/s at batch {best['batch']} "
+              f"({best['robot_s_per_s'] / TARGET:.2f}× the target). Solver share: the vmapped solver re-run on "
+              "every phase's batch of logged problems, over the loop's wall time (the rest is the RK4 truth "
+              f"model, problem building and the scan); not measured above batch {SHARE_MAX_BATCH}.", ""]
+    if ipopt is not None:
+        one = next(r for r in results if r["batch"] == 1)
+        lines += ["## Peer in the same loop: IPOPT", "",
+                  "The batch-1 rollout's problems solved by IPOPT through CasADi (exact Hessian, tol 1e-6, case-D "
+                  "seed, one core) in place of jaxmpc's solver; the loop's non-solver time is kept.", "",
+                  "| solver | solves | converged | iterations mean | solve ms median | loop s | robot-s/s | "
+                  "jaxmpc ÷ peer |", "| --- | --- | --- | --- | --- | --- | --- | --- |",
+                  f"| jaxmpc, batch 1 | {one['solves']} | {one['solves'] - one['failures']} | "
+                  f"{one['iterations_mean']:.2f} | — | {one['median_s']:.3f} | {one['robot_s_per_s']:.1f} | 1 |",
+                  f"| jaxmpc, batch {best['batch']} | | | | | | {best['robot_s_per_s']:.1f} | "
+                  f"{best['robot_s_per_s'] / ipopt['robot_s_per_s']:.1f} vs IPOPT |",
+                  f"| IPOPT | {ipopt['solves']} | {ipopt['converged']} | {ipopt['iterations_mean']:.2f} | "
+                  f"{ipopt['median_ms']:.2f} | {ipopt['loop_s']:.3f} | {ipopt['robot_s_per_s']:.1f} | "
+                  f"{one['robot_s_per_s'] / ipopt['robot_s_per_s']:.2f} (batch 1) |", ""]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help=f"batches {QUICK_BATCHES}")
+    ap.add_argument("--batches", default=None, help="comma-separated batch sizes (overrides the default list)")
+    ap.add_argument("--no-ipopt", action="store_true", help="skip the IPOPT-in-the-loop peer")
+    ap.add_argument("--out", default=None, help="results file (default: the closed-loop section of "
+                                                "benchmarks/RESULTS.md; with --quick <tmp>/RESULTS_closed_loop_quick.md)")
+    args = ap.parse_args(argv)
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from benchmarks import _machine
+
+    batches = QUICK_BATCHES if args.quick else FULL_BATCHES
+    if args.batches:
+        batches = tuple(int(b) for b in args.batches.split(","))
+    info = _machine.machine_info()
+    started = time.strftime("%Y-%m-%d %H:%M:%S %Z")
+    t_all = time.perf_counter()
+    results, ipopt = [], None
+    for k, b in enumerate(batches):
+        el = time.perf_counter() - t_all
+        log(f"== [{k + 1}/{len(batches)}] batch {b} (elapsed {el:.0f} s"
+            + (f", ETA ≥ {el / k * (len(batches) - k):.0f} s)" if k else ")"))
+        r = measure_batch(b, share=b <= SHARE_MAX_BATCH)
+        log(f"   {r['robot_s_per_s']:.1f} robot-s/s, median {r['median_s']:.3f} s over {r['repeats']}"
+            + (f", solver share {100 * r['solver_share']:.0f} %" if "solver_share" in r else ""))
+        if b == 1 and not args.no_ipopt and "_problems" in r:
+            try:
+                ipopt = ipopt_in_loop(r["_problems"], r["_running"], r["median_s"], r["solver_s"])
+                log(f"   IPOPT in the loop: {ipopt['robot_s_per_s']:.2f} robot-s/s")
+            except ImportError as err:  # casadi is in the bench extra
+                log(f"   IPOPT skipped: {err}")
+        r.pop("_problems", None)
+        r.pop("_running", None)
+        results.append(r)
+    text = report(results, ipopt, info, args.quick, started, time.perf_counter() - t_all)
+    if args.out:
+        out = pathlib.Path(args.out)
+        out.write_text(text, encoding="utf-8")
+    elif args.quick:
+        out = pathlib.Path(tempfile.gettempdir()) / "RESULTS_closed_loop_quick.md"
+        out.write_text(text, encoding="utf-8")
+    else:
+        out = ROOT / "benchmarks" / "RESULTS.md"
+        _machine.write_section(out, "closed_loop", text)
+    log(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,94 @@
+"""The reproduction's measures and report (the experiments themselves run in `jaxmpc reproduce`).
+
+Running the experiments compiles a dozen closed loops, which is too slow for the
+suite; the full run's numbers are in docs/reproduction.md.  Here the pieces
+that turn rollouts into claims are checked on data with known answers, and
+the series extraction on a real rollout of the shared test configuration.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from jaxmpc import _reproduce as rp
+from jaxmpc._closed_loop import LoopConfig, make_pushes, ramp_commands, simulate, standing_start
+
+CONFIG = LoopConfig(duration=3.0)  # as tests/test_closed_loop.py: one compiled loop for both modules
+
+
+def test_recovery_time():
+    t = np.arange(0.0, 5.0, 0.1)
+    err = np.where((t >= 2.0) & (t < 3.05), 0.5, 0.01)  # pushed at 2 s, back under 0.1 from 3.1 s
+    assert rp.recovery_time(t, err, 2.0) == pytest.approx(1.1)
+    assert rp.recovery_time(t, np.full_like(t, 0.01), 2.0) == 0.0
+    assert math.isinf(rp.recovery_time(t, np.where(t >= 2.0, 0.5, 0.0), 2.0))  # never recovers
+    assert math.isinf(rp.recovery_time(t, err, 9.0))  # no sample after the push
+
+
+def test_turn_schedule_windows_lie_inside_the_turns():
+    commands, windows = rp._turn_schedule(12.0)
+    times, values = np.asarray(commands.times), np.asarray(commands.values)
+    for t0, t1, rate in windows:
+        assert t0 < t1
+        for t in np.linspace(t0, t1, 7):
+            assert np.interp(t, times, values[:, 2]) == pytest.approx(rate)
+    assert [w[2] for w in windows] == [1.0, -1.0]
+
+
+def test_division_series_of_a_rollout():
+    sc = standing_start("trot", 1.0, pushes=make_pushes([np.inf], [[0.0, 0.0, 0.0]]),
+                        commands=ramp_commands([1.0, 2.0], [[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]]))
+    r = simulate(sc, CONFIG)
+    s = rp.division_series(r)
+    n = 12 * CONFIG.divisions + 1  # t = 0 and every division end
+    assert all(np.shape(v) == (n,) for v in s.values())
+    np.testing.assert_allclose(s["t"][-1], CONFIG.duration)
+    np.testing.assert_allclose(s["desired_speed"][1:], 1.0, atol=1e-12)
+    np.testing.assert_allclose(s["speed_error"], s["speed"] - s["desired_speed"])
+    assert np.max(np.abs(s["speed_error"][s["t"] >= 1.0])) < 0.05
+    assert np.max(np.abs(s["yaw_rate"])) < 0.05  # straight line
+
+
+def _fake_results():
+    gait = {"fallen": False, "fall_time": math.inf, "mean_speed_error": 0.002, "max_abs_roll": 0.05,
+            "max_abs_pitch": 0.1, "mean_pitch": 0.05, "reach_events": 0, "failures": 0, "iterations": 6.0}
+    runs = {}
+    for g, v in rp._gait_runs():
+        for arm in rp.ARM_LAG:
+            runs[f"{g}@{v:g}/{arm}"] = {**gait, "gait": g, "speed": v, "arm": arm}
+    runs["pronk@1/paper"].update(fallen=True, fall_time=18.4)
+    case = {"fallen": False, "fall_time": math.inf, "mean_speed_error": 0.01, "failures": 0, "solves": 20,
+            "iterations_mean": 6.0, "iterations_std": 1.0, "solve_ms_mean": 4.0, "solve_ms_std": 0.5,
+            "solve_ms_median": 4.0}
+    cases = {f"{g}/{c}": {**case, "solve_ms_mean": 4.0 + "DCBA".index(c)} for g in rp.CASE_GAITS for c in "ABCD"}
+    push = {f"{v:g}/phase{p}": {"speed": v, "phase": p, "push_time": 2.0, "fallen": False, "recovery_s": 0.8,
+                                "recovered": True, "peak_roll": 0.5, "peak_pitch": 0.3, "reach_events": 1}
+            for v in (0.0, 0.5, 1.0) for p in (0, 1)}
+    ramp = {"fallen": False, "mean_speed_error": 0.005, "final_speed": 0.999, "steady_pitch_deg": 6.7,
+            "peak_roll_deg": 1.0}
+    turn = {"fallen": False, "mean_speed_error": 0.003, "turns": {
+        "left": {"commanded": 1.0, "mean_yaw_rate": 0.93, "mean_roll": -0.04, "peak_abs_roll": 0.2,
+                 "leans_into_turn": True},
+        "right": {"commanded": -1.0, "mean_yaw_rate": -0.92, "mean_roll": 0.04, "peak_abs_roll": 0.2,
+                  "leans_into_turn": True}}}
+    return {"gaits": {"runs": runs}, "cases": {"runs": cases}, "push": {"runs": push}, "ramp": {"run": ramp},
+            "turn": {"run": turn}}
+
+
+def test_report_states_the_measured_numbers(tmp_path):
+    doc = tmp_path / "docs" / "reproduction.md"
+    doc.parent.mkdir()
+    figures = tmp_path / "figures"
+    rp.write_report(_fake_results(), str(doc), figure_dir=str(figures), header=["# title", ""])
+    text = doc.read_text()
+    assert "| pronk | 1 | falls at 18.4 s |" in text
+    assert "Without a fall: 12 of 13 runs with the paper's arm, 13 of 13 with the midpoint arm." in text
+    assert "Fastest case per gait: trot D, bound D, rotary_gallop D" in text
+    assert "| 6.7 |" in text and "+0.930" in text
+    assert "](../figures/fig5_footfalls.png)" in text  # figures linked relative to the report
+
+
+def test_unknown_experiment_is_rejected(tmp_path):
+    with pytest.raises(ValueError, match="unknown experiments"):
+        rp.reproduce(str(tmp_path), only=("fig12",), progress=False)
