@@ -113,6 +113,13 @@ def problem_arrays(problem) -> dict[str, np.ndarray]:
     out = {k: np.asarray(get(k), dtype=np.float64) for k in _FLOAT_FIELDS}
     for k in ("contact", "link", "fixed"):
         out[k] = np.asarray(get(k)).astype(bool)
+    try:
+        lag = get("arm_lag")
+    except (KeyError, AttributeError):
+        lag = None
+    if lag is not None and float(np.asarray(lag)) != 0.0:
+        # The peers implement eq. (9) as printed (SPEC §3), not the midpoint-arm option.
+        raise ValueError(f"peers solve the paper's lever arm only; this problem has arm_lag = {float(lag)}")
     T = out["dt"].shape[0]
     if out["x0"].shape != (12,) or out["uref"].shape != (T, 24) or out["contact"].shape != (T, 4):
         raise ValueError("peers solve one unbatched problem at a time; got x0 shape "

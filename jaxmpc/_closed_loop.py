@@ -860,8 +860,10 @@ def _validate(scenario: Scenario, batch: tuple[int, ...]) -> None:
             _check(f"scenario.{which}.{name}", getattr(prm, name), (), batch, positive=True)
         _check(f"scenario.{which}.inertia", prm.inertia, (3,), batch, positive=True)
         _check(f"scenario.{which}.gravity", prm.gravity, (3,), batch)
+        _check(f"scenario.{which}.arm_lag", prm.arm_lag, (), batch, nonneg=True)
     for name, shape in (("Q", (12,)), ("R", (24,)), ("QT", (12,))):
-        _check(f"scenario.weights.{name}", getattr(s.weights, name), shape, batch, nonneg=True)
+        if getattr(s.weights, name) is not None:
+            _check(f"scenario.weights.{name}", getattr(s.weights, name), shape, batch, nonneg=True)
 
 
 def _unique_tables(table: GaitTable, batch: tuple[int, ...]) -> list[GaitTable]:

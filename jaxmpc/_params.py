@@ -98,12 +98,20 @@ class Weights:
     Attributes:
         Q: (12,) state weights for (p, Θ, ṗ, ω), Table I.
         R: (24,) input weights for (r_1, f_1, …, r_4, f_4), Table I.
-        QT: (12,) terminal weights; SPEC §6 sets ``Q_T = Q``.
+        QT: (12,) terminal weights, or ``None`` (the default): ``Q_T = Q``, as
+            SPEC §6 sets it, so that ``dataclasses.replace(w, Q=…)`` changes
+            the terminal weight too and a gradient with respect to ``Q``
+            includes the terminal cost.
     """
 
     Q: np.ndarray = dataclasses.field(default_factory=_table_i_q)
     R: np.ndarray = dataclasses.field(default_factory=_table_i_r)
-    QT: np.ndarray = dataclasses.field(default_factory=_table_i_q)
+    QT: np.ndarray | None = None
+
+    @property
+    def terminal(self):
+        """The terminal weights in use: ``QT``, or ``Q`` when ``QT`` is None."""
+        return self.Q if self.QT is None else self.QT
 
 
 def _finite_positive(name: str, value, *, allow_zero: bool = False) -> None:
@@ -153,6 +161,8 @@ def validate_weights(weights: Weights) -> Weights:
         return weights
     for name, shape in (("Q", (12,)), ("R", (24,)), ("QT", (12,))):
         value = getattr(weights, name)
+        if value is None and name == "QT":
+            continue
         if np.shape(value) != shape:
             raise ValueError(f"weights.{name} must have shape {shape}, got {np.shape(value)}")
         _finite_positive(f"weights.{name}", value, allow_zero=True)

@@ -103,6 +103,12 @@ class SolverOptions:
         unrolled: fixed-length loop differentiated through its iterations
             (for checks) instead of implicit differentiation at the solution.
         verbose: print per-iteration progress with ``jax.debug.print``.
+        low_precision_tolerance: dtype behaviour.  In a dtype with fewer than
+            53 mantissa bits (float32, bfloat16) each tolerance above is
+            raised to at least this value: float32 resolves ~1e-7 relative,
+            forces are ~80 N and the cost ~1e3, so 1e-6 in SI units is out of
+            reach, and driving slacks to 1e-7 makes λ/s swamp the Newton
+            matrix (its Cholesky then fails).  float64 is unaffected.
     """
 
     max_iterations: int = 50
@@ -114,6 +120,14 @@ class SolverOptions:
     step_fraction: float = 0.995
     unrolled: bool = False
     verbose: bool = False
+    low_precision_tolerance: float = 1e-3
+
+    def tolerances(self, dtype) -> tuple[float, float, float]:
+        """``(violation, stationarity, complementarity)`` tolerances in use for ``dtype``."""
+        tols = (self.tol_violation, self.tol_stationarity, self.tol_complementarity)
+        if jnp.finfo(dtype).nmant >= 52:
+            return tols
+        return tuple(max(t, self.low_precision_tolerance) for t in tols)
 
 
 class Layout(NamedTuple):
@@ -574,15 +588,21 @@ def _step(state: _State, problem: Problem, lay: Layout, options: SolverOptions, 
     der = _derivatives(z, lam, problem, lay)
     m = jnp.maximum(jnp.sum(con_mask), 1)
     grad_f = der.grad_l - der.jac_g.T @ lam
-    stat = jnp.max(jnp.abs(der.grad_l)) / jnp.maximum(1.0, jnp.max(jnp.abs(grad_f)))
+    scale = jnp.maximum(1.0, jnp.max(jnp.abs(grad_f)))
+    if jnp.finfo(z.dtype).nmant < 52:
+        # In low precision ∇L carries the round-off of the terms it sums: the
+        # condensed cost gradient (of the size of the cost per unit of z) and
+        # J_gᵀλ, which cancel at a solution.  Scale by them, not by their sum.
+        scale = jnp.maximum(scale, jnp.maximum(jnp.abs(der.f), jnp.max(jnp.abs(der.jac_g.T @ lam))))
+    stat = jnp.max(jnp.abs(der.grad_l)) / scale
     # Violation in SI units: friction rows are in units of f_s.
     fs = _force_scale(problem)
     S = lay.slot_stage.shape[0]
     viol_rows = jnp.maximum(der.g, 0.0) * jnp.concatenate([jnp.full(4 * S, fs), jnp.ones(S, fs.dtype)])
     viol = jnp.max(jnp.where(con_mask, viol_rows, 0.0))
     mu = jnp.sum(jnp.where(con_mask, s * lam, 0.0)) / m
-    converged = (viol <= options.tol_violation) & (stat <= options.tol_stationarity) & (
-        mu <= options.tol_complementarity)
+    tol_v, tol_s, tol_c = options.tolerances(z.dtype)
+    converged = (viol <= tol_v) & (stat <= tol_s) & (mu <= tol_c)
 
     r_p = der.g + s
     def direction(L, solve_linear):
@@ -599,7 +619,7 @@ def _step(state: _State, problem: Problem, lay: Layout, options: SolverOptions, 
         sigma = jnp.clip((mu_aff / mu) ** 3, 0.0, 1.0)
         # Never aim below a tenth of the tolerance: slacks collapsing to 1e-20 would
         # make λ/s overflow the Newton matrix (as IPOPT's μ_min).
-        mu_t = jnp.maximum(sigma * mu, 0.1 * options.tol_complementarity)
+        mu_t = jnp.maximum(sigma * mu, 0.1 * tol_c)
         dz, ds, dl = newton(s * lam + ds_a * dl_a - mu_t)
         # Fraction to the boundary τ = max(τ_min, 1 − μ): near the solution steps approach 1.
         tau = jnp.maximum(options.step_fraction, 1.0 - mu)

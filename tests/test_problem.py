@@ -200,3 +200,29 @@ def test_bad_input_raises_before_jit(change, match):
 def test_bad_options_raise(kwargs, match):
     with pytest.raises(ValueError, match=match):
         jaxmpc.build_problem(GOOD["x0"], GOOD["footholds"], "trot", 0, (0.5, 0, 0), **kwargs)
+
+
+def test_terminal_weight_follows_q_by_default():
+    """SPEC §6: Q_T = Q.  ``Weights.QT = None`` (default) keeps it so when Q changes."""
+    x0 = jnp.array([0.0, 0.0, 0.45] + [0.0] * 9)
+    feet = jnp.zeros((4, 3))
+    table_i = jaxmpc.Weights()
+    assert table_i.QT is None
+    p = jaxmpc.build_problem(x0, feet, "trot", weights=table_i)
+    np.testing.assert_array_equal(np.asarray(p.QT), np.asarray(table_i.Q))
+    q = np.asarray(table_i.Q).copy()
+    q[4] = 100.0
+    lowered = jaxmpc.build_problem(x0, feet, "trot", weights=jaxmpc.Weights(Q=q))
+    np.testing.assert_array_equal(np.asarray(lowered.QT), q)
+    own = np.ones(12)
+    explicit = jaxmpc.build_problem(x0, feet, "trot", weights=jaxmpc.Weights(QT=own))
+    np.testing.assert_array_equal(np.asarray(explicit.QT), own)
+    # and the gradient with respect to Q includes the terminal cost
+    X = p.xd.at[:, 2].add(0.01)
+    U = p.uref
+
+    def cost(qv):
+        return jaxmpc.objective(p._replace(Q=qv, QT=qv), X, U)
+
+    g = jax.grad(cost)(jnp.asarray(table_i.Q))
+    assert float(g[2]) == pytest.approx(9 * 0.01**2)  # 8 stages + the terminal node
