@@ -82,7 +82,7 @@ def measure_batch(batch: int, share: bool) -> dict:
     config = jaxmpc.LoopConfig(duration=DURATION, log="summary")
     scenario, config = _prepare(scenario, config, batched=True)
     fn = lambda s: _closed_loop_batch_jit(s, config=config)  # noqa: E731
-    compile_s, out = _timed(fn, scenario)
+    first_s, out = _timed(fn, scenario)  # compilation and one run
     times = []
     spent = 0.0
     while len(times) < MAX_REPEATS and (len(times) < 3 or spent < REPEAT_BUDGET_S) and spent < 3 * REPEAT_BUDGET_S:
@@ -95,7 +95,7 @@ def measure_batch(batch: int, share: bool) -> dict:
     times = np.asarray(times)
     med = float(np.median(times))
     res = {
-        "batch": batch, "compile_s": compile_s, "repeats": len(times), "median_s": med,
+        "batch": batch, "first_call_s": first_s, "repeats": len(times), "median_s": med,
         "min_s": float(times.min()), "max_s": float(times.max()),
         "robot_s_per_s": batch * DURATION / med, "fallen": int(s.fallen.sum()),
         "solves": int(s.solves.sum()), "failures": int(s.failures.sum()),
@@ -156,20 +156,21 @@ def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, sta
         f"Trot, {DURATION:g} s per rollout (40 solves), N = 2, K = 4, 1 ms RK4 truth steps, float64, seed D for "
         "every solve, speeds 0.5–1.5 m/s, one push of up to 10 N s per rollout (a Monte-Carlo push sweep), "
         "`log=\"summary\"`. Wall time of the compiled `simulate_batch` call (compile excluded, reported "
-        "separately), `block_until_ready`, repeated; spread is min–max over the repeats.", "",
+        "separately as the first call, which compiles and runs once), `block_until_ready`, repeated; spread is "
+        "min–max over the repeats.", "",
         "## Machine and versions", "",
         "**QUICK RUN — small batches only; not the project's reported figures.**\n" if quick else "",
         machine_table(info).rstrip(), "",
         "## Robot-seconds per wall second", "",
         f"Target: ≥ {TARGET:g} robot-s/s (1,000 rollouts of 10 s in under a minute).", "",
-        "| batch | robot-s/s | wall s median (min–max) | repeats | compile s | solver share | fallen | "
+        "| batch | robot-s/s | wall s median (min–max) | repeats | first call s (compile + run) | solver share | fallen | "
         "failed solves | iterations mean (max) |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in results:
         share = f"{100 * r['solver_share']:.0f} %" if "solver_share" in r else "not measured"
         lines.append(f"| {r['batch']} | {r['robot_s_per_s']:.1f} | {r['median_s']:.3f} ({r['min_s']:.3f}–"
-                     f"{r['max_s']:.3f}) | {r['repeats']} | {r['compile_s']:.1f} | {share} | {r['fallen']} | "
+                     f"{r['max_s']:.3f}) | {r['repeats']} | {r['first_call_s']:.1f} | {share} | {r['fallen']} | "
                      f"{r['failures']} | {r['iterations_mean']:.2f} ({r['max_iterations']}) |")
     best = max(results, key=lambda r: r["robot_s_per_s"])
     lines += ["", f"Best: {best['robot_s_per_s']:.1f} robot-s/s at batch {best['batch']} "
