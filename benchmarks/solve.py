@@ -912,7 +912,9 @@ def build_report(results: dict, info: dict, quick: bool, sz: Sizes, started: str
     out.append("## (b) Batched throughput (float64, `jit(vmap(solve))`)\n\nA vmapped while loop runs until its "
                "slowest member stops, so a batch costs its worst member's iterations.\n\n")
     out.append(parts("throughput:", "b") + failures("throughput:"))
-    out.append("## (c) float32\n\nSame solver and tolerances in a process with x64 off (problems built in float32).\n\n")
+    out.append("## (c) float32\n\nSame solver in a process with x64 off (problems built in float32). In float32 "
+               "the solver raises its tolerances to `SolverOptions.low_precision_tolerance`, so the float64 "
+               "'converged' count below stays near 0; the statuses say whether the float32 solves converged.\n\n")
     out.append(parts("float32", "c") + failures("float32"))
     out.append("## (d) Peers on the same problems: IPOPT and SLSQP\n\nIPOPT: CasADi, exact Hessian, tol 1e-6, "
                "NLP built once per problem structure (`benchmarks/peers.py`), timed around the solver call; "
