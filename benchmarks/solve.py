@@ -526,6 +526,25 @@ def _repeats(sz: Sizes, batch: int) -> int:
     return sz.repeats if batch <= 256 else min(sz.repeats, 3 if batch <= 1024 else 2)
 
 
+def time_single_solves(problems, options, label: str):
+    """Compile on the first problem, then time one cold (case-D seed) solve per problem.
+
+    Returns:
+        ``(compile_s, flops, runs)``: compile time, XLA's flop estimate and one
+        ``solution_row`` dict with ``time_s`` per problem.
+    """
+    inits = [seed_init(p) for p in problems]
+    compile_s, flops = compile_single(problems[0], options, inits[0])
+    timed_solve(problems[0], options, inits[0])
+    runs = []
+    prog = Progress(label, len(problems))
+    for p, g in zip(problems, inits):
+        t, out = timed_solve(p, options, g)
+        runs.append(dict(solution_row(out), time_s=t))
+        prog.step()
+    return compile_s, flops, runs
+
+
 def sec_throughput(sz: Sizes, gait: str, N: int, K: int) -> dict:
     """(b) batched throughput of jit(vmap(solve))."""
     jax, _, _, S = _jax()
@@ -589,15 +608,7 @@ def sec_float32(sz: Sizes) -> dict:
         problems, _ = make_problems(gait, sz.float32_n, N, K, seed0=1000, label=f"float32 {label}")
         assert problems[0].x0.dtype == jnp.float32
         options = sized_options(problems)
-        inits = [seed_init(p) for p in problems]
-        compile_s, _ = compile_single(problems[0], options, inits[0])
-        timed_solve(problems[0], options, inits[0])
-        runs = []
-        prog = Progress(f"float32 latency {label}", len(problems))
-        for p, g in zip(problems, inits):
-            t, out = timed_solve(p, options, g)
-            runs.append(dict(solution_row(out), time_s=t))
-            prog.step()
+        compile_s, _, runs = time_single_solves(problems, options, f"float32 latency {label}")
         t = stats([r["time_s"] for r in runs])
         it = stats([r["iterations"] for r in runs])
         per_it = stats([r["time_s"] / (r["iterations"] + 1) for r in runs])
@@ -709,16 +720,8 @@ def sec_horizon(sz: Sizes) -> dict:
         try:
             problems, _ = make_problems("trot", sz.horizon_n, N, 4, seed0=3000 + N, label=f"horizon N={N}")
             options = sized_options(problems)
-            inits = [seed_init(p) for p in problems]
             log(f"  [horizon N={N}] compiling")
-            compile_s, flops = compile_single(problems[0], options, inits[0])
-            timed_solve(problems[0], options, inits[0])
-            runs = []
-            prog = Progress(f"horizon N={N}", len(problems))
-            for p, g in zip(problems, inits):
-                t, out = timed_solve(p, options, g)
-                runs.append(dict(solution_row(out), time_s=t))
-                prog.step()
+            compile_s, flops, runs = time_single_solves(problems, options, f"horizon N={N}")
             t = stats([r["time_s"] for r in runs])
             per = stats([r["time_s"] / (r["iterations"] + 1) for r in runs])
             nvar = 3 * options.max_slots + 2 * options.max_footholds
