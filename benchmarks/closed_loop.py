@@ -12,7 +12,7 @@ start in 2–8 s — with ``log="summary"`` (what a sweep keeps), compiled first
 ``block_until_ready`` after each call, repeated, median and spread reported.
 
 The solver's share: the same batch is run once more with full logs, every
-logged problem is rebuilt with its seed, and the vmapped solver is timed on
+logged problem is rebuilt with its seed, and the solver is timed (in the same mode) on
 each phase's batch of problems in turn; the sum over phases over the loop's
 time is the share.  IPOPT in the same loop (the peer): the batch-1 rollout's
 problems solved by IPOPT (CasADi, tol 1e-6, case-D seed), plus the loop's
@@ -38,6 +38,7 @@ DURATION = 10.0  # s per rollout
 FULL_BATCHES = (1, 4, 16, 64, 256, 1024)
 QUICK_BATCHES = (1, 4, 16)
 SHARE_MAX_BATCH = 256  # the solver-share replay is skipped above this (it costs another full run)
+VMAP_MAX_BATCH = 64  # whole-batch vmap rows, for comparison (slower on the CPU; minutes per call above this)
 TARGET = 200.0  # robot-s/s (issue: 1,000 rollouts of 10 s in under a minute)
 MAX_REPEATS = 5
 REPEAT_BUDGET_S = 120.0  # stop repeating a batch size once this much time has been spent on it
@@ -70,18 +71,19 @@ def _timed(fn, *args):
     return time.perf_counter() - t0, out
 
 
-def measure_batch(batch: int, share: bool) -> dict:
-    """Time one batch size; optionally the solver's share of it."""
+def measure_batch(batch: int, share: bool, chunk: int | None = 1) -> dict:
+    """Time one batch size run ``chunk`` rollouts at a time (``None``: all vmapped); optionally the solver's share."""
     import jax
 
     import jaxmpc
     from jaxmpc._closed_loop import _closed_loop_batch_jit, _prepare, _replay_impl
-    from jaxmpc._solver import solve
+    from jaxmpc._solver import map_batch, solve
 
     scenario = sweep(batch)
     config = jaxmpc.LoopConfig(duration=DURATION, log="summary")
     scenario, config = _prepare(scenario, config, batched=True)
-    fn = lambda s: _closed_loop_batch_jit(s, config=config)  # noqa: E731
+    chunk_n = batch if chunk is None else chunk
+    fn = lambda s: _closed_loop_batch_jit(s, config=config, chunk=chunk_n)  # noqa: E731
     first_s, out = _timed(fn, scenario)  # compilation and one run
     times = []
     spent = 0.0
@@ -95,7 +97,7 @@ def measure_batch(batch: int, share: bool) -> dict:
     times = np.asarray(times)
     med = float(np.median(times))
     res = {
-        "batch": batch, "first_call_s": first_s, "repeats": len(times), "median_s": med,
+        "batch": batch, "chunk": chunk, "first_call_s": first_s, "repeats": len(times), "median_s": med,
         "min_s": float(times.min()), "max_s": float(times.max()),
         "robot_s_per_s": batch * DURATION / med, "fallen": int(s.fallen.sum()),
         "solves": int(s.solves.sum()), "failures": int(s.failures.sum()),
@@ -104,7 +106,7 @@ def measure_batch(batch: int, share: bool) -> dict:
     }
     if share:
         full_config = config.__class__(**{**config.__dict__, "log": "full", "log_plans": True})
-        rollout = jax.block_until_ready(_closed_loop_batch_jit(scenario, config=full_config))
+        rollout = jax.block_until_ready(_closed_loop_batch_jit(scenario, config=full_config, chunk=chunk_n))
         replay = jax.jit(jax.vmap(lambda sc, lg: _replay_impl(sc, lg, full_config)))
         problems, guesses = jax.block_until_ready(replay(scenario, rollout.log))
         n = int(np.shape(rollout.log.time)[1])
@@ -112,7 +114,7 @@ def measure_batch(batch: int, share: bool) -> dict:
             solve_b = jax.jit(lambda p, g: solve(p, config.solver, g))
             pick = lambda tree, k: jax.tree_util.tree_map(lambda a: a[0, k], tree)  # noqa: E731
         else:
-            solve_b = jax.jit(jax.vmap(lambda p, g: solve(p, config.solver, g)))
+            solve_b = jax.jit(lambda P, G: map_batch(lambda a: solve(a[0], config.solver, a[1]), (P, G), chunk_n))
             pick = lambda tree, k: jax.tree_util.tree_map(lambda a: a[:, k], tree)  # noqa: E731
         items = [(pick(problems, k), pick(guesses, k)) for k in range(n)]
         jax.block_until_ready(solve_b(*items[0]))  # compile
@@ -163,22 +165,26 @@ def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, sta
         machine_table(info).rstrip(), "",
         "## Robot-seconds per wall second", "",
         f"Target: ≥ {TARGET:g} robot-s/s (1,000 rollouts of 10 s in under a minute).", "",
-        "| batch | robot-s/s | wall s median (min–max) | repeats | first call s (compile + run) | solver share | fallen | "
-        "failed solves | iterations mean (max) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "Rollouts run one after another inside the compiled call (`lax.map`, chunk 1: the default of "
+        "`simulate_batch` on the CPU, each rollout's solves stopping at their own iteration counts) or all "
+        "vmapped (chunk = batch: every phase's solves run as long as the slowest rollout's).", "",
+        "| batch | rollouts in lock step | robot-s/s | wall s median (min–max) | repeats | first call s (compile + run) | "
+        "solver share | fallen | failed solves | iterations mean (max) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in results:
         share = f"{100 * r['solver_share']:.0f} %" if "solver_share" in r else "not measured"
-        lines.append(f"| {r['batch']} | {r['robot_s_per_s']:.1f} | {r['median_s']:.3f} ({r['min_s']:.3f}–"
+        mode = "1 (lax.map)" if r.get("chunk") == 1 else ("all (vmap)" if r.get("chunk") is None else str(r["chunk"]))
+        lines.append(f"| {r['batch']} | {mode} | {r['robot_s_per_s']:.1f} | {r['median_s']:.3f} ({r['min_s']:.3f}–"
                      f"{r['max_s']:.3f}) | {r['repeats']} | {r['first_call_s']:.1f} | {share} | {r['fallen']} | "
                      f"{r['failures']} | {r['iterations_mean']:.2f} ({r['max_iterations']}) |")
     best = max(results, key=lambda r: r["robot_s_per_s"])
+    one = next(r for r in results if r["batch"] == 1)
     lines += ["", f"Best: {best['robot_s_per_s']:.1f} robot-s/s at batch {best['batch']} "
-              f"({best['robot_s_per_s'] / TARGET:.2f}× the target). Solver share: the vmapped solver re-run on "
-              "every phase's batch of logged problems, over the loop's wall time (the rest is the RK4 truth "
+              f"({best['robot_s_per_s'] / TARGET:.2f}× the target). Solver share: the solver re-run (in the same "
+              "mode) on every phase's batch of logged problems, over the loop's wall time (the rest is the RK4 truth "
               f"model, problem building and the scan); not measured above batch {SHARE_MAX_BATCH}.", ""]
     if ipopt is not None:
-        one = next(r for r in results if r["batch"] == 1)
         lines += ["## Peer in the same loop: IPOPT", "",
                   "The batch-1 rollout's problems solved by IPOPT through CasADi (exact Hessian, tol 1e-6, case-D "
                   "seed, one core) in place of jaxmpc's solver; the loop's non-solver time is kept.", "",
@@ -219,7 +225,7 @@ def main(argv=None) -> int:
         el = time.perf_counter() - t_all
         log(f"== [{k + 1}/{len(batches)}] batch {b} (elapsed {el:.0f} s"
             + (f", ETA ≥ {el / k * (len(batches) - k):.0f} s)" if k else ")"))
-        r = measure_batch(b, share=b <= SHARE_MAX_BATCH)
+        r = measure_batch(b, share=b <= SHARE_MAX_BATCH, chunk=1)
         log(f"   {r['robot_s_per_s']:.1f} robot-s/s, median {r['median_s']:.3f} s over {r['repeats']}"
             + (f", solver share {100 * r['solver_share']:.0f} %" if "solver_share" in r else ""))
         if b == 1 and not args.no_ipopt and "_problems" in r:
@@ -230,6 +236,11 @@ def main(argv=None) -> int:
                 log(f"   IPOPT skipped: {err}")
         r.pop("_problems", None)
         r.pop("_running", None)
+        results.append(r)
+    for b in [b for b in batches if 1 < b <= VMAP_MAX_BATCH]:  # the whole batch vmapped, for comparison
+        log(f"== batch {b}, all rollouts vmapped")
+        r = measure_batch(b, share=False, chunk=None)
+        log(f"   {r['robot_s_per_s']:.1f} robot-s/s, median {r['median_s']:.3f} s over {r['repeats']}")
         results.append(r)
     text = report(results, ipopt, info, args.quick, started, time.perf_counter() - t_all)
     if args.out:

@@ -10,7 +10,7 @@ Sections (SPEC §11; STYLE §6):
 a. single-solve latency of ``jaxmpc._solver.solve`` (jitted, one problem per
    call, every call a different problem), cold from the case-D seed and
    warm-started from the solution of a similar problem;
-b. batched throughput of ``jit(vmap(solve))``;
+b. batched throughput (``lax.map``, chunked and whole-batch ``vmap``, two processes);
 c. float32 (a subprocess with x64 off) beside float64;
 d. IPOPT (one process; two processes pinned one per core) and SLSQP on the
    same problems, objectives and speed compared;
@@ -349,27 +349,29 @@ def ipopt_sequential(problems, label, guesses=None):
     return rows
 
 
-def ipopt_parallel(problems, label, processes: int = 2):
-    """IPOPT in ``processes`` spawned workers, each pinned to one core; returns (wall_s, rows)."""
+def usable_cores(processes: int) -> list[int]:
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(processes))
+    return cores[:max(1, min(processes, len(cores)))]
+
+
+def run_pinned(target, worker_args, ready_timeout: float, what: str):
+    """Start one spawned process per ``worker_args`` entry, ``target(*args, conn)``; time them from "go".
+
+    Each worker sends "ready" once set up (built, compiled), waits for "go",
+    works and sends its result.  Returns ``(wall_s, results)``.
+    """
     import multiprocessing as mp
 
-    from benchmarks import peers
-
-    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(processes))
-    processes = max(1, min(processes, len(cores)))
-    dicts = [peers.problem_arrays(p) for p in problems]
-    chunks = [dicts[i::processes] for i in range(processes)]
     ctx = mp.get_context("spawn")
     workers = []
-    log(f"  [{label}] starting {processes} pinned IPOPT workers on cores {cores[:processes]}")
-    for i in range(processes):
+    for args in worker_args:
         parent, child = ctx.Pipe()
-        proc = ctx.Process(target=peers.ipopt_worker, args=(cores[i], chunks[i], child), daemon=True)
+        proc = ctx.Process(target=target, args=(*args, child), daemon=True)
         proc.start()
         workers.append((proc, parent))
-    for proc, conn in workers:
-        if not conn.poll(600):
-            raise RuntimeError("IPOPT worker did not get ready within 600 s")
+    for _, conn in workers:
+        if not conn.poll(ready_timeout):
+            raise RuntimeError(f"{what} worker did not get ready within {ready_timeout:.0f} s")
         assert conn.recv() == "ready"
     t0 = time.perf_counter()
     for _, conn in workers:
@@ -378,6 +380,19 @@ def ipopt_parallel(problems, label, processes: int = 2):
     wall = time.perf_counter() - t0
     for proc, _ in workers:
         proc.join(30)
+    return wall, results
+
+
+def ipopt_parallel(problems, label, processes: int = 2):
+    """IPOPT in ``processes`` spawned workers, each pinned to one core; returns (wall_s, rows)."""
+    from benchmarks import peers
+
+    cores = usable_cores(processes)
+    processes = len(cores)
+    dicts = [peers.problem_arrays(p) for p in problems]
+    log(f"  [{label}] starting {processes} pinned IPOPT workers on cores {cores}")
+    wall, results = run_pinned(peers.ipopt_worker, [(cores[i], dicts[i::processes]) for i in range(processes)],
+                               600, "IPOPT")
     rows = [None] * len(dicts)
     for i, (_, chunk_rows) in enumerate(results):
         for j, (obj, it, ok, t) in enumerate(chunk_rows):
@@ -545,54 +560,119 @@ def time_single_solves(problems, options, label: str):
     return compile_s, flops, runs
 
 
+def _batch_solver(options, chunk):
+    """jit of the batched solve: ``chunk`` members vmapped at a time (``None``: the whole batch)."""
+    jax, _, _, S = _jax()
+    if chunk is None:
+        return jax.jit(jax.vmap(lambda p, g: S.solve(p, options, g)))
+    return jax.jit(lambda P, G: S.map_batch(lambda a: S.solve(a[0], options, a[1]), (P, G), chunk))
+
+
+def _batch_inputs(problems, B):
+    jax, _, jaxmpc, S = _jax()
+    P = stack([problems[k % len(problems)] for k in range(B)])
+    return P, jax.vmap(lambda p: S.Guess(*jaxmpc.seed_guess(p)))(P)
+
+
+def _throughput_worker(core, gait, N, K, pool_n, indices, reps, conn):
+    """One pinned process of the two-process throughput run: build, compile, report ready, time on "go"."""
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {core})
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    problems, _ = make_problems(gait, pool_n, N, K, seed0=5000, label=f"worker {core}")
+    options = sized_options(problems)
+    P, G = _batch_inputs([problems[k] for k in indices], len(indices))
+    fn = _batch_solver(options, 1)
+    jax.block_until_ready(fn(P, G))
+    conn.send("ready")
+    assert conn.recv() == "go"
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(P, G))
+        times.append(time.perf_counter() - t0)
+    conn.send((times, int(np.sum(np.asarray(out.status) == 0))))
+
+
+def throughput_two_processes(gait, N, K, pool_n, B, reps, processes=2):
+    """``B`` solves split over ``processes`` pinned processes (one per core); returns (wall per batch, converged)."""
+    cores = usable_cores(processes)
+    args = [(cores[i], gait, N, K, pool_n, [k % pool_n for k in range(i, B, len(cores))], reps)
+            for i in range(len(cores))]
+    wall, results = run_pinned(_throughput_worker, args, 1800, "throughput")
+    return wall / reps, sum(r[1] for r in results), len(cores)
+
+
+# Batches above this are not run with the whole batch vmapped (minutes per call, and slower than lax.map).
+_VMAP_MAX_BATCH = 1024
+
+
 def sec_throughput(sz: Sizes, gait: str, N: int, K: int) -> dict:
-    """(b) batched throughput of jit(vmap(solve))."""
+    """(b) batched throughput: members one after another (``lax.map``), in chunks of 8, and all vmapped."""
     jax, _, _, S = _jax()
     label = f"{gait} N={N} K={K}"
     pool_n = min(sz.pool, max(sz.batches))
     problems, _ = make_problems(gait, pool_n, N, K, seed0=5000, label=f"throughput {label}")
     options = sized_options(problems)
-    batched = jax.jit(jax.vmap(lambda p, g: S.solve(p, options, g)))
+    modes = [("lax.map, chunk 1", 1), ("lax.map, chunks of 8 vmapped", 8), ("vmap whole batch", None)]
     rows, data_rows = [], []
     for B in sz.batches:
-        try:
-            sel = [problems[k % pool_n] for k in range(B)]
-            P = stack(sel)
-            G = jax.vmap(lambda p: S.Guess(*_jax()[2].seed_guess(p)))(P)
-            log(f"  [throughput {label}] batch {B}: compiling")
-            t0 = time.perf_counter()
-            lowered = batched.lower(P, G)
-            compiled = lowered.compile()
-            compile_s = time.perf_counter() - t0
-            flops = _flops(compiled, lowered)
-            out = compiled(P, G)
-            jax.block_until_ready(out)
-            times = []
-            reps = _repeats(sz, B)
-            prog = Progress(f"throughput {label} batch {B}", reps)
-            for _ in range(reps):
+        P, G = _batch_inputs(problems, B)
+        for mode, chunk in modes:
+            if chunk is None and B > _VMAP_MAX_BATCH:
+                rows.append([B, mode, "", "not run", "", "", "", "", ""])
+                continue
+            if chunk == 8 and B < 16:
+                continue
+            try:
+                fn = _batch_solver(options, chunk)
+                log(f"  [throughput {label}] batch {B}, {mode}: compiling")
                 t0 = time.perf_counter()
-                out = compiled(P, G)
-                jax.block_until_ready(out)
-                times.append(time.perf_counter() - t0)
-                prog.step()
-            it = np.asarray(out.iterations)
-            conv = (np.asarray(out.violation) <= VIOL_TOL) & (np.asarray(out.stationarity) <= STAT_TOL)
-            thr = [B / t for t in times]
-            r = {"batch": B, "compile_s": compile_s, "times": times, "solves_per_s_median": float(np.median(thr)),
-                 "solves_per_s_min": float(min(thr)), "solves_per_s_max": float(max(thr)),
-                 "max_iterations": int(it.max()), "mean_iterations": float(it.mean()),
-                 "converged": int(conv.sum()), "flops_body": flops, "distinct": min(B, pool_n)}
-            data_rows.append(r)
-            rows.append([B, min(B, pool_n), f"{compile_s:.1f}", ms(np.median(times)), fmt(r["solves_per_s_median"]),
-                         f"{fmt(r['solves_per_s_min'])}–{fmt(r['solves_per_s_max'])}", r["max_iterations"],
-                         fmt(r["mean_iterations"]), f"{r['converged']}/{B}"])
-        except Exception:  # noqa: BLE001
-            rows.append([B, "", "", "failed", traceback.format_exc().splitlines()[-1][:120], "", "", "", ""])
+                lowered = fn.lower(P, G)
+                compiled = lowered.compile()
+                compile_s = time.perf_counter() - t0
+                flops = _flops(compiled, lowered)
+                out = jax.block_until_ready(compiled(P, G))
+                times = []
+                reps = _repeats(sz, B)
+                prog = Progress(f"throughput {label} batch {B} {mode}", reps)
+                for _ in range(reps):
+                    t0 = time.perf_counter()
+                    out = jax.block_until_ready(compiled(P, G))
+                    times.append(time.perf_counter() - t0)
+                    prog.step()
+                it = np.asarray(out.iterations)
+                conv = (np.asarray(out.violation) <= VIOL_TOL) & (np.asarray(out.stationarity) <= STAT_TOL)
+                thr = [B / t for t in times]
+                r = {"batch": B, "mode": mode, "chunk": chunk, "compile_s": compile_s, "times": times,
+                     "solves_per_s_median": float(np.median(thr)), "solves_per_s_min": float(min(thr)),
+                     "solves_per_s_max": float(max(thr)), "max_iterations": int(it.max()),
+                     "mean_iterations": float(it.mean()), "converged": int(conv.sum()), "flops_body": flops,
+                     "distinct": min(B, pool_n), "processes": 1}
+                data_rows.append(r)
+                rows.append([B, mode, f"{compile_s:.1f}", ms(np.median(times)), fmt(r["solves_per_s_median"]),
+                             f"{fmt(r['solves_per_s_min'])}–{fmt(r['solves_per_s_max'])}", r["max_iterations"],
+                             fmt(r["mean_iterations"]), f"{r['converged']}/{B}"])
+            except Exception:  # noqa: BLE001
+                rows.append([B, mode, "", "failed", traceback.format_exc().splitlines()[-1][:120], "", "", "", ""])
+    B2 = max(b for b in sz.batches if b <= pool_n)
+    try:
+        reps = _repeats(sz, B2)
+        log(f"  [throughput {label}] batch {B2} on two pinned processes (lax.map each)")
+        wall, conv, procs = throughput_two_processes(gait, N, K, pool_n, B2, reps)
+        r = {"batch": B2, "mode": f"{procs} processes, lax.map each", "chunk": 1, "solves_per_s_median": B2 / wall,
+             "converged": conv, "processes": procs, "wall_per_batch_s": wall, "reps": reps}
+        data_rows.append(r)
+        rows.append([B2, r["mode"], "", ms(wall), fmt(B2 / wall), f"(mean of {reps})", "", "", f"{conv}/{B2}"])
+    except Exception:  # noqa: BLE001
+        rows.append([B2, "2 processes", "", "failed", traceback.format_exc().splitlines()[-1][:120], "", "", "", ""])
     md = (f"#### {label} (slots S = {options.max_slots}, footholds P = {options.max_footholds}; "
           f"timed repeats per batch: {', '.join(f'{b}: {_repeats(sz, b)}' for b in sz.batches)})\n\n"
-          + table(["batch", "distinct problems", "compile s", "median ms / batch", "solves/s (median)",
-                   "solves/s (min–max)", "loop iterations (slowest member)", "mean iterations", "converged"], rows)
+          + table(["batch", "mode", "compile s", "median ms / batch", "solves/s (median)",
+                   "solves/s (min–max)", "iterations (slowest member)", "mean iterations", "converged"], rows)
           + "\n")
     return {"parts": {"b": md}, "data": {"label": label, "rows": data_rows, "threads": thread_count()}}
 
@@ -912,8 +992,12 @@ def build_report(results: dict, info: dict, quick: bool, sz: Sizes, started: str
                "Warm: the similar problem (same gait/phase/command, measured state moved by up to 5 mm, 0.02 rad, "
                "0.05 m/s, 0.05 rad/s) started from the previous problem's solution.\n\n")
     out.append(parts("latency:", "a") + failures("latency:"))
-    out.append("## (b) Batched throughput (float64, `jit(vmap(solve))`)\n\nA vmapped while loop runs until its "
-               "slowest member stops, so a batch costs its worst member's iterations.\n\n")
+    out.append("## (b) Batched throughput (float64)\n\nThree ways to run a batch through one compiled program: "
+               "`lax.map` one member after another (each stops at its own iteration count; the default of "
+               "`solve_problem` and `simulate_batch` on the CPU), `lax.map` over chunks of 8 vmapped members, and "
+               "the whole batch vmapped (a vmapped while loop runs until its slowest member stops, so every member "
+               "pays the worst member's iterations). The two-process row splits the batch over two processes "
+               "pinned to one core each, as IPOPT's two-process row in (d).\n\n")
     out.append(parts("throughput:", "b") + failures("throughput:"))
     out.append("## (c) float32\n\nSame solver in a process with x64 off (problems built in float32). In float32 "
                "the solver raises its tolerances to `SolverOptions.low_precision_tolerance`, so the float64 "
@@ -981,10 +1065,15 @@ def _flops_md(results) -> str:
                 if not r.get("flops_body"):
                     rows.append([d.get("label"), f"batch {r.get('batch')}", "n/a (no XLA flop count)", "", "", ""])
                 if r.get("flops_body"):
-                    f = r["flops_body"] * (r["max_iterations"] + 1)  # whole batch, slowest member's loop
-                    rate = f * r["solves_per_s_median"] / r["batch"]
-                    rows.append([d["label"], f"batch {r['batch']}", fmt(r["flops_body"] / 1e6 / r["batch"]),
-                                 fmt(f / 1e6 / r["batch"]), fmt(rate / 1e9),
+                    if r.get("chunk") is None:  # whole batch vmapped: every member pays the slowest loop
+                        step = r["flops_body"] / r["batch"]
+                        per_solve = step * (r["max_iterations"] + 1)
+                    else:  # lax.map: the counted body is one chunk's loop body; members stop on their own
+                        step = r["flops_body"] / r["chunk"]
+                        per_solve = step * (r["mean_iterations"] + 1)
+                    rate = per_solve * r["solves_per_s_median"]
+                    rows.append([d["label"], f"batch {r['batch']}, {r.get('mode', 'vmap')}", fmt(step / 1e6),
+                                 fmt(per_solve / 1e6), fmt(rate / 1e9),
                                  f"{100 * rate / 1e9 / p64:.2f}%" if p64 else "–"])
     lines.append(table(["problem", "mode", "XLA MFLOP per step (per problem)", "est. MFLOP per solve",
                         "achieved GFLOP/s", "of float64 peak"], rows))

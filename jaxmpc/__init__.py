@@ -64,6 +64,7 @@ from jaxmpc._solver import Guess as Guess
 from jaxmpc._solver import Solution as Solution
 from jaxmpc._solver import SolverOptions as SolverOptions
 from jaxmpc._solver import Status as Status
+from jaxmpc._solver import batch_chunk as batch_chunk
 from jaxmpc._solver import required_sizes as required_sizes
 from jaxmpc._solver import solve as solve
 from jaxmpc._solver import solve_problem as solve_problem

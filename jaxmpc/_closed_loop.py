@@ -43,6 +43,7 @@ nothing it computes can turn the rest of the batch into NaN.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time as _time
 from typing import Any, Callable, NamedTuple
@@ -57,7 +58,7 @@ from jaxmpc._params import Params, Weights, hip_offsets
 from jaxmpc._problem import Problem, build_problem_traced, seed_guess
 from jaxmpc._rotations import rot_to_euler
 from jaxmpc._simulator import TruthState, apply_push, measure, simulate_division, truth_state
-from jaxmpc._solver import Guess, SolverOptions, Status, required_sizes, solve
+from jaxmpc._solver import Guess, SolverOptions, Status, batch_chunk, map_batch, required_sizes, solve
 
 __all__ = [
     "Commands",
@@ -949,11 +950,11 @@ _build_at_phases = jax.jit(_build_at_phases_impl, static_argnames=("n_phases", "
 _closed_loop_jit = jax.jit(closed_loop, static_argnames=("config",))
 
 
-def _batched(scenario: Scenario, config: LoopConfig) -> Rollout:
-    return jax.vmap(lambda s: closed_loop(s, config))(scenario)
+def _batched(scenario: Scenario, config: LoopConfig, chunk: int) -> Rollout:
+    return map_batch(lambda s: closed_loop(s, config), scenario, chunk)
 
 
-_closed_loop_batch_jit = jax.jit(_batched, static_argnames=("config",))
+_closed_loop_batch_jit = jax.jit(_batched, static_argnames=("config", "chunk"))
 
 _TIMINGS = ("none", "total", "per_solve")
 
@@ -1010,14 +1011,20 @@ def simulate(scenario: Scenario, config: LoopConfig = LoopConfig(), *, timing: s
     return out
 
 
-def simulate_batch(scenario: Scenario, config: LoopConfig = LoopConfig(), *, timing: str = "none") -> Rollout:
-    """Run a batch of rollouts in one compiled, vmapped program.
+def simulate_batch(scenario: Scenario, config: LoopConfig = LoopConfig(), *, timing: str = "none",
+                   chunk: int | str | None = "auto") -> Rollout:
+    """Run a batch of rollouts in one compiled program.
 
     Args:
         scenario: a :class:`Scenario` whose leaves have one leading batch axis
             (:func:`stack_scenarios`).
         config: :class:`LoopConfig` shared by the batch.
         timing: ``"none"`` or ``"total"`` (wall time of the whole batch).
+        chunk: rollouts run in lock step (vmapped); chunks run in sequence
+            (``lax.map``).  ``None`` vmaps the whole batch; ``"auto"``
+            (default) is 1 on the CPU, where each rollout's solves then stop
+            at their own iteration counts, and the whole batch on an
+            accelerator (:func:`jaxmpc.batch_chunk`).  Results do not depend on it.
 
     Returns:
         A :class:`Rollout` with a leading batch axis on every array.
@@ -1025,7 +1032,8 @@ def simulate_batch(scenario: Scenario, config: LoopConfig = LoopConfig(), *, tim
     if timing not in _TIMINGS or timing == "per_solve":
         raise ValueError(f"timing must be 'none' or 'total' for a batch, got {timing!r}")
     scenario, config = _prepare(scenario, config, batched=True)
-    return _run_timed(_closed_loop_batch_jit, scenario, config, timing)
+    chunk = batch_chunk(chunk, int(np.shape(scenario.gait.n_phases)[0]))
+    return _run_timed(functools.partial(_closed_loop_batch_jit, chunk=chunk), scenario, config, timing)
 
 
 # ---------------------------------------------------------------------------

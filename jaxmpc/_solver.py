@@ -63,8 +63,8 @@ from jaxmpc._model import discrete_dynamics
 from jaxmpc._problem import Problem, arm_lag_of, max_violation, objective
 from jaxmpc._rotations import rot_z
 
-__all__ = ["Guess", "Layout", "SolverOptions", "Solution", "Status", "layout", "required_sizes", "solve",
-           "solve_problem"]
+__all__ = ["Guess", "Layout", "SolverOptions", "Solution", "Status", "batch_chunk", "layout", "map_batch",
+           "required_sizes", "solve", "solve_problem"]
 
 
 class Status(enum.IntEnum):
@@ -306,7 +306,10 @@ def _friction(z, problem, lay):
 
 def _reach(z, problem, lay):
     """Reach (23) in squared form ``(‖r − R_z p_h‖² − l²) / 2l`` (≈ metres near the bound)."""
-    X, U = _decode(z, problem, lay)
+    return _reach_of(_decode(z, problem, lay)[1], problem, lay)
+
+
+def _reach_of(U, problem, lay):
     r = U.reshape(-1, 4, 2, 3)[lay.slot_stage, lay.slot_foot, 0, :]
     hip = jax.vmap(lambda a, h: rot_z(a) @ h)(problem.psi_d[lay.slot_stage], problem.hips[lay.slot_foot])
     g = (jnp.sum((r - hip) ** 2, axis=-1) - problem.lmax**2) / (2 * problem.lmax)
@@ -315,6 +318,12 @@ def _reach(z, problem, lay):
 
 def _constraints(z, problem, lay):
     return jnp.concatenate([_friction(z, problem, lay), _reach(z, problem, lay)])
+
+
+def _cost_and_constraints(z, problem, lay):
+    """(11) and the stacked (24), (23) from one rollout."""
+    X, U = _decode(z, problem, lay)
+    return objective(problem, X, U), jnp.concatenate([_friction(z, problem, lay), _reach_of(U, problem, lay)])
 
 
 # ---------------------------------------------------------------------------
@@ -407,20 +416,82 @@ def _selection(problem: Problem, lay: Layout):
     return idx, w, c
 
 
-def _derivatives(z, lam, problem, lay) -> _Derivatives:
-    """Objective, constraints and exact reduced derivatives by condensing per-stage derivatives.
+def _skew(v):
+    """``[v]×`` for (..., 3) vectors: ``_skew(a) @ b = a × b``."""
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    o = jnp.zeros_like(x)
+    return jnp.stack([jnp.stack([o, -z, y], -1), jnp.stack([z, o, -x], -1), jnp.stack([-y, x, o], -1)], -2)
 
-    Forward rollout, backward costates ``λ_i = ℓ_x + A_iᵀλ_{i+1} + c_xᵀμ_i``,
-    forward sensitivities ``Z_{i+1} = A_i Z_i + B_i E_i`` and the reduced
-    Hessian ``Σ_i G_iᵀ ∇²(ℓ_i + λ_{i+1}ᵀφ_i + μ_iᵀc_i) G_i`` with ``G_i = [Z_i; E_i]``.
+
+def _stage_jacobians(Xs, V, data: _StageData, problem: Problem):
+    """``A_i = ∂x_{i+1}/∂x_i`` (T, 12, 12) and ``B_i = ∂x_{i+1}/∂v_i`` (T, 12, 20) of (9)–(10), closed form.
+
+    Only the torque of (5) is nonlinear: ``τ = R_z(ψ)ᵀ Σ_j ρ_j × f_j`` with
+    ``ρ_j = r_j − arm_lag Δt ṗ`` and, for a stance foot, ``r_j = (p_j − p̂)``
+    (the foothold on the ground), so ``∂τ/∂p̂ = R_zᵀ Σ_stance [f_j]×``,
+    ``∂τ/∂ṗ = arm_lag Δt R_zᵀ Σ_j [f_j]×``, ``∂τ/∂ψ = −R_zᵀ (e_z × Σ_j ρ_j × f_j)``,
+    ``∂τ/∂f_j = R_zᵀ [ρ_j]×`` and ``∂τ/∂p_j = −R_zᵀ [f_j]×`` (its x, y columns).
+    """
+    T = Xs.shape[0]
+    dtype = Xs.dtype
+    dt = data.dt
+    cf = data.contact.astype(dtype)[..., None, None]  # (T, 4, 1, 1)
+    U = jax.vmap(_stage_input)(Xs, V, data).reshape(T, 4, 2, 3)
+    lag = arm_lag_of(problem) * dt
+    rho = U[:, :, 0] - lag[:, None, None] * Xs[:, None, 6:9]
+    f = U[:, :, 1]
+    Rt = jnp.swapaxes(jax.vmap(rot_z)(Xs[:, 5]), -1, -2)  # (T, 3, 3) R_zᵀ
+    Fx = _skew(f)  # (T, 4, 3, 3)
+    tw = jnp.sum(jnp.cross(rho, f), axis=1)  # (T, 3) world torque
+    inv_i = 1.0 / problem.inertia
+    d_p = inv_i[None, :, None] * (Rt @ jnp.sum(cf * Fx, axis=1))
+    d_v = inv_i[None, :, None] * (Rt @ (lag[:, None, None] * jnp.sum(Fx, axis=1)))
+    ez_tw = jnp.stack([-tw[:, 1], tw[:, 0], jnp.zeros_like(tw[:, 0])], axis=-1)
+    d_psi = -inv_i[None, :] * jnp.einsum("tab,tb->ta", Rt, ez_tw)
+    d_f = inv_i[None, None, :, None] * jnp.einsum("tab,tjbc->tjac", Rt, _skew(rho))  # (T, 4, 3, 3)
+    d_foot = -inv_i[None, None, :, None] * jnp.einsum("tab,tjbc->tjac", Rt, cf * Fx)[..., :2]  # (T, 4, 3, 2)
+    z3 = jnp.zeros((T, 3, 3), dtype)
+    acc_x = jnp.concatenate([
+        jnp.zeros((T, 3, 12), dtype),
+        jnp.concatenate([d_p, z3[..., :2], d_psi[..., None], d_v, z3], axis=-1)], axis=1)  # (T, 6, 12)
+    lin_f = jnp.broadcast_to(jnp.eye(3, dtype=dtype) / problem.mass, (T, 4, 3, 3))
+    acc_v = jnp.concatenate([
+        jnp.concatenate([jnp.swapaxes(lin_f, 1, 2).reshape(T, 3, 12), jnp.zeros((T, 3, 8), dtype)], axis=-1),
+        jnp.concatenate([jnp.swapaxes(d_f, 1, 2).reshape(T, 3, 12), jnp.swapaxes(d_foot, 1, 2).reshape(T, 3, 8)],
+                        axis=-1)], axis=1)  # (T, 6, 20)
+    w = jnp.concatenate([jnp.broadcast_to(0.5 * dt[:, None] ** 2, (T, 6)), jnp.broadcast_to(dt[:, None], (T, 6))],
+                        axis=1)[..., None]  # (T, 12, 1)
+    eye6 = jnp.eye(6, dtype=dtype)
+    base = jnp.block([[eye6, jnp.zeros((6, 6), dtype)], [jnp.zeros((6, 6), dtype), eye6]])
+    shift = jnp.concatenate([jnp.concatenate([jnp.zeros((6, 6), dtype), eye6], axis=1),
+                             jnp.zeros((6, 12), dtype)], axis=0)
+    A = base[None] + dt[:, None, None] * shift[None] + w * jnp.concatenate([acc_x, acc_x], axis=1)
+    B = w * jnp.concatenate([acc_v, acc_v], axis=1)
+    return A, B
+
+
+def _derivatives(z, lam, problem, lay) -> _Derivatives:
+    """Objective, constraints and exact reduced derivatives, condensed with dense matmuls.
+
+    Forward rollout of (9); forward sensitivities ``Z_{i+1} = A_i Z_i + B_i E_i``
+    (``E_i`` the one-hot selection of stage i's variables from z, so no scatter
+    runs per iteration); backward costates ``λ_i = ℓ_x + A_iᵀλ_{i+1} + c_xᵀμ_i``.
+    The cost (11)–(12) is a convex quadratic of (X, U) and the reach (23) of r,
+    and U is affine in (x_i, v_i), so the Gauss–Newton part is exactly
+    ``Jᵀ W J`` over the state rows ``Z_i`` and the stance lever-arm rows
+    ``∂r_ij/∂z`` (force rows are one-hot: a diagonal).  The only other curvature
+    is the costate-weighted torque of (5), ``wᵀ R_z(ψ)ᵀ Σ_j ρ_j × f_j``, whose
+    second derivatives in (ψ, ρ_j, f_j) are written in closed form below.
     """
     T = problem.dt.shape[0]
     S = lay.slot_stage.shape[0]
     n = z.shape[0]
+    dtype = z.dtype
     data = _stage_data(problem)
     idx, w, c = _selection(problem, lay)
-    z_pad = jnp.concatenate([z, jnp.zeros(1, z.dtype)])  # index n reads 0
-    V = w * z_pad[idx] + c
+    E = w[..., None] * (idx[..., None] == jnp.arange(n)[None, None, :]).astype(dtype)  # (T, 20, n) one-hot
+    V = jnp.einsum("tan,n->ta", E, z) + c
+
     def forward(x, inp):
         x_next = _stage_next(x, inp[0], inp[1], problem)
         return x_next, x_next
@@ -428,71 +499,98 @@ def _derivatives(z, lam, problem, lay) -> _Derivatives:
     _, X = lax.scan(forward, problem.x0, (V, data), unroll=_UNROLL)
     X = jnp.concatenate([problem.x0[None], X], axis=0)
     Xs = X[:-1]
-    # Stage derivatives, lifted over stages.
-    jac_phi = jax.vmap(jax.jacfwd(_stage_next, argnums=(0, 1)), in_axes=(0, 0, 0, None))(Xs, V, data, problem)
-    A, B = jac_phi  # (T, 12, 12), (T, 12, 20)
-    cost_i = jax.vmap(_stage_cost, in_axes=(0, 0, 0, None))(Xs, V, data, problem)
-    lx, lv = jax.vmap(jax.grad(_stage_cost, argnums=(0, 1)), in_axes=(0, 0, 0, None))(Xs, V, data, problem)
-    reach = jax.vmap(_stage_reach, in_axes=(0, 0, 0, None))(Xs, V, data, problem)  # (T, 4)
-    cx, cv = jax.vmap(jax.jacfwd(_stage_reach, argnums=(0, 1)), in_axes=(0, 0, 0, None))(Xs, V, data, problem)
-    # Reach multipliers per (stage, foot) from the slots.
-    mu = jnp.zeros((T, 4), z.dtype).at[lay.slot_stage, lay.slot_foot].add(
-        jnp.where(lay.slot_valid, lam[4 * S:], 0.0))
-    terminal = lambda x: jnp.sum(problem.QT * (problem.xd[-1] - x) ** 2)  # noqa: E731
-    # Backward costates.
-    def backward(lam1, inp):
-        lx_i, a_i, cx_i, mu_i = inp
-        return lx_i + a_i.T @ lam1 + cx_i.T @ mu_i, lam1
+    A, B = _stage_jacobians(Xs, V, data, problem)
+    BE = jnp.einsum("tab,tbn->tan", B, E)
 
-    # costate[i] = λ_{i+1}, the multiplier of stage i's dynamics.
-    _, costate = lax.scan(backward, jax.grad(terminal)(X[-1]), (lx, A, cx, mu), reverse=True, unroll=_UNROLL)
-    grad_v = lv + jnp.einsum("tab,ta->tb", B, costate) + jnp.einsum("tjb,tj->tb", cv, mu)
-    grad = jnp.zeros(n + 1, z.dtype).at[idx].add(w * grad_v)[:n]
-
-    def stage_lagrangian(x, v, d, lam1, mu_i):
-        return _stage_cost(x, v, d, problem) + jnp.dot(lam1, _stage_next(x, v, d, problem)) + jnp.dot(
-            mu_i, _stage_reach(x, v, d, problem))
-
-    def joint(w, d, lam1, mu_i):
-        return stage_lagrangian(w[:12], w[12:], d, lam1, mu_i)
-
-    def convex(w, d, mu_i):
-        # Stage cost and reach are convex quadratics of (x_i, v_i): no curvature is lost here
-        # but that of the dynamics (bilinear r × f, yaw), weighted by the costates.
-        return _stage_cost(w[:12], w[12:], d, problem) + jnp.dot(mu_i, _stage_reach(w[:12], w[12:], d, problem))
-
-    W = jnp.concatenate([Xs, V], axis=-1)
-    K_full = jax.vmap(jax.hessian(joint))(W, data, costate, mu)  # (T, 32, 32)
-    K_gn = jax.vmap(jax.hessian(convex))(W, data, mu)
-    K = jnp.stack([K_full, K_gn])  # (2, T, 32, 32): both Hessians assembled in one pass
-    # Forward sensitivities Z_i = dx_i/dz.
-    BE = jax.vmap(lambda b, i, ww: jnp.zeros((12, n + 1), z.dtype).at[:, i].add(b * ww[None, :])[:, :n])(B, idx, w)
     def sensitivity(z_i, inp):
         a_i, be_i = inp
         return a_i @ z_i + be_i, z_i
 
-    Z_T, Zi = lax.scan(sensitivity, jnp.zeros((12, n), z.dtype), (A, BE), unroll=_UNROLL)  # Zi[i] = dx_i/dz
+    Z_T, Zi = lax.scan(sensitivity, jnp.zeros((12, n), dtype), (A, BE), unroll=_UNROLL)  # Zi[i] = dx_i/dz
     Z = jnp.concatenate([Zi, Z_T[None]], axis=0)
-    Kxx, Kxv, Kvv = K[..., :12, :12], K[..., :12, 12:], K[..., 12:, 12:]
-    H = jnp.einsum("tan,ktab,tbm->knm", Zi, Kxx, Zi) + (Z[-1].T @ (2 * problem.QT[:, None] * Z[-1]))[None]
-    # Cross terms Zᵢᵀ K_xv Eᵢ and Eᵢᵀ K_vv Eᵢ by scatter: Eᵢ selects (scaled) entries of z.
-    C = jnp.einsum("tan,ktab->ktnb", Zi, Kxv) * w[None, :, None, :]  # (2, T, n, 20)
-    cross = jnp.zeros((2, n, n + 1), z.dtype)
-    cross = cross.at[:, jnp.arange(n)[None, :, None], idx[:, None, :]].add(C)[..., :n]
-    vv = Kvv * w[None, :, :, None] * w[None, :, None, :]
-    H_vv = jnp.zeros((2, n + 1, n + 1), z.dtype).at[:, idx[:, :, None], idx[:, None, :]].add(vv)[:, :n, :n]
-    H = H + cross + jnp.swapaxes(cross, -1, -2) + H_vv
-    # Reach rows: J = c_x Z + c_v E, gathered at the slots.
-    cvE = jax.vmap(lambda b, i, ww: jnp.zeros((4, n + 1), z.dtype).at[:, i].add(b * ww[None, :])[:, :n])(cv, idx, w)
-    jac_reach_all = jnp.einsum("tja,tan->tjn", cx, Zi) + cvE
-    jac_reach = jac_reach_all[lay.slot_stage, lay.slot_foot]
-    reach_g = jnp.where(lay.slot_valid, reach[lay.slot_stage, lay.slot_foot], -1.0)
-    jac_reach = jnp.where(lay.slot_valid[:, None], jac_reach, 0.0)
-    jac_fric = jax.jacfwd(_friction)(jnp.zeros_like(z), problem, lay)  # constant: linear in z
+
+    # Stage quantities in the paper's variables.
+    cf = problem.contact.astype(dtype)[..., None]  # (T, 4, 1) stance
+    act = data.active[:, None, None]
+    Rm = problem.R.reshape(4, 2, 3)
+    uref = problem.uref.reshape(T, 4, 2, 3)
+    U = jax.vmap(_stage_input)(Xs, V, data).reshape(T, 4, 2, 3)
+    r, f = U[:, :, 0], U[:, :, 1]
+    # ∂r_ij/∂z for stance feet: r = (p_j − p̂_i)_xy, −ẑ_i (swing r is the constant r_ref).
+    E_foot = jnp.concatenate([E[:, 12:].reshape(T, 4, 2, n), jnp.zeros((T, 4, 1, n), dtype)], axis=2)
+    G_r = cf[..., None] * (E_foot - Zi[:, None, :3, :])  # (T, 4, 3, n)
+    E_f = E[:, :12].reshape(T, 4, 3, n)  # ∂f_ij/∂z (zero for swing)
+    # Reach (23) per stage-foot, then at the slots.
+    d = r - data.hips_w
+    lmax = problem.lmax
+    reach_all = (jnp.sum(d**2, axis=-1) - lmax**2) / (2 * lmax)  # (T, 4)
+    jac_reach_all = jnp.einsum("tja,tjan->tjn", d / lmax, G_r)
+    sel = (((lay.slot_stage * 4 + lay.slot_foot)[:, None] == jnp.arange(4 * T)[None, :])
+           & lay.slot_valid[:, None]).astype(dtype)  # (S, 4T)
+    jac_reach = sel @ jac_reach_all.reshape(4 * T, n)
+    reach_g = jnp.where(lay.slot_valid, sel @ reach_all.reshape(-1), -1.0)
+    mu = (sel.T @ lam[4 * S:]).reshape(T, 4)
+    # Stage gradients of ℓ + μᵀc: through r (stance) and f.
+    dl_dr = cf * (2 * act * Rm[None, :, 0] * (r - uref[:, :, 0]) + mu[..., None] * d / lmax)  # (T, 4, 3)
+    lx = 2 * data.node_weight[:, None] * problem.Q[None, :] * (Xs - data.xd)
+    lx = lx.at[:, :3].add(-jnp.sum(dl_dr, axis=1))
+    lv = jnp.concatenate([(2 * act * Rm[None, :, 1] * (f - uref[:, :, 1])).reshape(T, 12),
+                          dl_dr[..., :2].reshape(T, 8)], axis=-1)
+
+    def backward(lam1, inp):
+        lx_i, a_i = inp
+        return lx_i + a_i.T @ lam1, lam1
+
+    # costate[i] = λ_{i+1}, the multiplier of stage i's dynamics.
+    _, costate = lax.scan(backward, 2 * problem.QT * (X[-1] - problem.xd[-1]), (lx, A), reverse=True,
+                          unroll=_UNROLL)
+    grad_v = lv + jnp.einsum("tab,ta->tb", B, costate)
+    grad = jnp.einsum("ta,tan->n", grad_v, E)
+
+    # Gauss–Newton part: state rows, lever-arm rows (cost and reach curvature), force diagonal.
+    Wx = 2 * jnp.concatenate([data.node_weight[:, None] * problem.Q[None, :], problem.QT[None]], axis=0)  # (T+1, 12)
+    Wr = cf * (2 * act * Rm[None, :, 0] + mu[..., None] / lmax)  # (T, 4, 3)
+    Zf = Z.reshape(-1, n)
+    Gf = G_r.reshape(-1, n)
+    H_gn = (Zf * Wx.reshape(-1, 1)).T @ Zf + (Gf * Wr.reshape(-1, 1)).T @ Gf
+    H_gn = H_gn + jnp.diag(jnp.einsum("tja,tjan->n", 2 * act * Rm[None, :, 1], E_f**2))
+
+    # Torque curvature: s_i = a·Σ_j ρ_j × f_j with a = R_z(ψ) w, w = (Δt²/2 λ_Θ + Δt λ_ω)/Ī,
+    # ρ_j = r_j − arm_lag Δt ṗ.  ∂²s/∂ρ∂f = −[a]×, ∂²s/∂ψ∂ρ_j = f_j × a', ∂²s/∂ψ∂f_j = a' × ρ_j,
+    # ∂²s/∂ψ² = Σ_j a''·(ρ_j × f_j), with a' = e_z × a and a'' = e_z × a'.
+    dt = problem.dt
+    wv = (0.5 * dt[:, None] ** 2 * costate[:, 3:6] + dt[:, None] * costate[:, 9:12]) / problem.inertia[None, :]
+    a = jax.vmap(lambda ang, v: rot_z(ang) @ v)(Xs[:, 5], wv)  # (T, 3)
+    zero = jnp.zeros_like(a[:, 0])
+    a1 = jnp.stack([-a[:, 1], a[:, 0], zero], axis=-1)
+    a2 = jnp.stack([-a[:, 0], -a[:, 1], zero], axis=-1)
+    lag = (arm_lag_of(problem) * dt)[:, None, None, None]
+    rho = r - lag[..., 0] * Xs[:, None, 6:9]
+    P_rho = G_r - lag * cf[..., None] * Zi[:, None, 6:9, :]  # (T, 4, 3, n)
+    P_psi = Zi[:, 5, :]  # (T, n)
+    ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
+    neg_skew = -jnp.stack([jnp.stack([zero, -az, ay], -1), jnp.stack([az, zero, -ax], -1),
+                           jnp.stack([-ay, ax, zero], -1)], axis=-2)  # (T, 3, 3) = −[a]×
+    right = (jnp.einsum("tab,tjbn->tjan", neg_skew, E_f)
+             + jnp.cross(f, a1[:, None, :])[..., None] * P_psi[:, None, None, :])
+    h_pp = jnp.sum(a2[:, None, :] * jnp.cross(rho, f), axis=(1, 2))  # (T,)
+    q = jnp.einsum("tja,tjan->tn", jnp.cross(a1[:, None, :], rho), E_f) + 0.5 * h_pp[:, None] * P_psi
+    M = P_rho.reshape(-1, n).T @ right.reshape(-1, n) + P_psi.T @ q
+    H = H_gn + M + M.T
+
+    mu_f = problem.mu
+    one = jnp.ones_like(mu_f)
+    blk = jnp.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, -1.0, 0.0]], dtype)
+    blk = blk.at[:, 2].set(-mu_f * one)  # (4, 3): rows of (24) for one slot
+    blocks = jnp.where(lay.slot_valid[:, None, None], blk[None], 0.0)  # (S, 4, 3)
+    jac_fric = jnp.einsum("sab,st->satb", blocks, jnp.eye(S, dtype=dtype)).reshape(4 * S, 3 * S)
+    jac_fric = jnp.concatenate([jac_fric, jnp.zeros((4 * S, n - 3 * S), dtype)], axis=1)
     g = jnp.concatenate([_friction(z, problem, lay), reach_g])
     jac_g = jnp.concatenate([jac_fric, jac_reach], axis=0)
-    f = jnp.sum(cost_i) + terminal(X[-1]) + jnp.sum(problem.Q * (problem.xd[0] - problem.x0) ** 2) * data.active[0]
-    return _Derivatives(f=f, g=g, grad_l=grad + jac_fric.T @ lam[: 4 * S], hess_l=H[0], jac_g=jac_g, hess_gn=H[1])
+    cost_i = jax.vmap(_stage_cost, in_axes=(0, 0, 0, None))(Xs, V, data, problem)
+    f_val = (jnp.sum(cost_i) + jnp.sum(problem.QT * (problem.xd[-1] - X[-1]) ** 2)
+             + jnp.sum(problem.Q * (problem.xd[0] - problem.x0) ** 2) * data.active[0])
+    return _Derivatives(f=f_val, g=g, grad_l=grad + jac_fric.T @ lam[: 4 * S], hess_l=H, jac_g=jac_g, hess_gn=H_gn)
 
 
 def _derivatives_autodiff(z, lam, problem, lay) -> _Derivatives:
@@ -515,7 +613,24 @@ def _derivatives_autodiff(z, lam, problem, lay) -> _Derivatives:
                         jac_g=jac_g, hess_gn=hess)
 
 
-def _factor(der: _Derivatives, s, lam, var_mask, differentiable: bool = False):
+def _barrier(jac_g, D, n):
+    """``J_gᵀ diag(D) J_g`` using the structure of the rows.
+
+    The friction rows (24) of slot s touch only that slot's three force
+    variables, so their part is block diagonal (S blocks of 3 × 3); only the
+    S reach rows are dense.
+    """
+    m = jac_g.shape[0]
+    S = m // 5
+    jf = jnp.einsum("sasb->sab", jac_g[: 4 * S, : 3 * S].reshape(S, 4, S, 3))  # (S, 4, 3) diagonal blocks
+    blocks = jnp.einsum("sa,sab,sac->sbc", D[: 4 * S].reshape(S, 4), jf, jf)
+    fric = jnp.einsum("sbc,st->sbtc", blocks, jnp.eye(S, dtype=D.dtype)).reshape(3 * S, 3 * S)
+    fric = jnp.pad(fric, ((0, n - 3 * S), (0, n - 3 * S)))
+    jr = jac_g[4 * S:]
+    return fric + (jr.T * D[4 * S:][None, :]) @ jr
+
+
+def _factor(der: _Derivatives, s, lam, var_mask, differentiable: bool = False, gn_lazy: bool = False):
     """Cholesky of the Newton matrix with as much of the exact Hessian as keeps it positive definite.
 
     ``∇²L = H_gn + H_dyn``: ``H_gn`` (cost and reach curvature) is positive
@@ -531,10 +646,11 @@ def _factor(der: _Derivatives, s, lam, var_mask, differentiable: bool = False):
     Returns:
         differentiable: ``(factor, theta)`` with θ ∈ {0, 1} chosen;
         otherwise ``((exact_factor, gauss_newton_factor), exact_ok)`` — the
-        caller picks the direction (see ``_step``).
+        caller picks the direction (see ``_step``); with ``gn_lazy`` the
+        Gauss–Newton matrix itself, for the caller to factorise if needed.
     """
     pad = jnp.diag(jnp.where(var_mask, 0.0, 1.0))  # padding variables: unit diagonal
-    barrier = (der.jac_g.T * (lam / s)[None, :]) @ der.jac_g
+    barrier = _barrier(der.jac_g, lam / s, var_mask.shape[0])
     base = der.hess_gn + pad + barrier
     # A relative 1e-10 on the diagonal keeps the θ = 0 matrix regular in directions
     # the cost ignores (the R = 0 cases of Table III).
@@ -548,6 +664,8 @@ def _factor(der: _Derivatives, s, lam, var_mask, differentiable: bool = False):
         theta = jnp.where(ok, 1.0, 0.0).astype(s.dtype)
         return _linalg.cholesky(base + theta * h_dyn), theta
     f_exact = _linalg.factor(base + h_dyn)
+    if gn_lazy:
+        return (f_exact, base), jnp.all(jnp.isfinite(f_exact.L))
     f_gn = _linalg.factor(base)
     return (f_exact, f_gn), jnp.all(jnp.isfinite(f_exact.L))
 
@@ -630,13 +748,20 @@ def _step(state: _State, problem: Problem, lay: Layout, options: SolverOptions, 
         L, exact = _factor(der, s, lam, var_mask, differentiable=True)
         dz, ds, dl, ap, ad, mu_t = direction(L, _linalg.cho_solve)
     else:
-        (f_exact, f_gn), exact = _factor(der, s, lam, var_mask)
+        (f_exact, gn_matrix), exact_ok = _factor(der, s, lam, var_mask, gn_lazy=True)
         d_exact = direction(f_exact, _linalg.solve)
-        d_gn = direction(f_gn, _linalg.solve)
+
         # The exact-Hessian direction can be positive definite only thanks to the barrier
-        # term and then runs straight into the bounds (step ≈ 0): take Gauss–Newton then.
-        exact = exact & (d_exact[3] >= jnp.minimum(0.5, d_gn[3]))
-        dz, ds, dl, ap, ad, mu_t = jax.tree_util.tree_map(lambda a, b: jnp.where(exact, a, b), d_exact, d_gn)
+        # term and then runs straight into the bounds (step ≈ 0): take Gauss–Newton when
+        # its step is longer.  Needed only when the exact step is short (a real branch
+        # when solved one at a time; both sides run under vmap).
+        def with_gauss_newton(_):
+            d_gn = direction(_linalg.factor(gn_matrix), _linalg.solve)
+            use = exact_ok & (d_exact[3] >= d_gn[3])
+            return jax.tree_util.tree_map(lambda a, b: jnp.where(use, a, b), d_exact, d_gn), use
+
+        (dz, ds, dl, ap, ad, mu_t), exact = lax.cond(exact_ok & (d_exact[3] >= 0.5), lambda _: (d_exact, exact_ok),
+                                                     with_gauss_newton, None)
     lam_new = jnp.where(con_mask, lam + ad * dl, 0.0)
     # Step acceptance (a one-point filter, after IPOPT's): with θ = ‖g + s‖₁ the primal
     # infeasibility and ψ = f − μ Σ log s the barrier objective, accept the longest of
@@ -644,22 +769,37 @@ def _step(state: _State, problem: Problem, lay: Layout, options: SolverOptions, 
     # test on ψ.  An ℓ1 merit with its penalty above the (large) reach multipliers
     # rejected good Newton steps near active reach constraints (Maratos effect).
     def measures(zz, ss):
-        gg = _constraints(zz, problem, lay)
+        cost, gg = _cost_and_constraints(zz, problem, lay)
         theta = jnp.sum(jnp.where(con_mask, jnp.abs(gg + ss), 0.0))
-        psi = _cost(zz, problem, lay) - mu_t * jnp.sum(jnp.where(con_mask, jnp.log(jnp.where(con_mask, ss, 1.0)), 0.0))
+        psi = cost - mu_t * jnp.sum(jnp.where(con_mask, jnp.log(jnp.where(con_mask, ss, 1.0)), 0.0))
         return theta, psi
 
     alphas = ap * 0.5 ** jnp.arange(_LINE_SEARCH_STEPS, dtype=z.dtype)
-    theta_a, psi_a = jax.vmap(lambda a: measures(z + a * dz, jnp.where(con_mask, s + a * ds, 1.0)))(alphas)
     theta0 = jnp.sum(jnp.where(con_mask, jnp.abs(r_p), 0.0))
     psi0 = der.f - mu_t * jnp.sum(jnp.where(con_mask, jnp.log(jnp.where(con_mask, s, 1.0)), 0.0))
     slope = (der.grad_l - der.jac_g.T @ lam) @ dz - mu_t * jnp.sum(jnp.where(con_mask, ds / s, 0.0))
     feasible = theta0 <= _THETA_MIN
-    armijo = psi_a <= psi0 + 1e-4 * alphas * jnp.minimum(slope, 0.0)
-    lenient = (theta_a <= (1 - 1e-5) * theta0) | (psi_a <= psi0 - 1e-5 * theta0)
-    ok = jnp.where(feasible & (slope < 0), armijo, lenient | armijo) & jnp.isfinite(psi_a)
-    first = jnp.argmax(ok)
-    ap = jnp.where(jnp.any(ok), alphas[first], alphas[-1])
+
+    def acceptable(a):
+        theta_a, psi_a = measures(z + a * dz, jnp.where(con_mask, s + a * ds, 1.0))
+        # Round-off slack (IPOPT does the same): at a solution the predicted decrease is below the
+        # round-off of ψ, and an exact test would cut good Newton steps there.
+        armijo = psi_a <= psi0 + 1e-4 * a * jnp.minimum(slope, 0.0) + 10 * jnp.finfo(psi0.dtype).eps * jnp.abs(psi0)
+        lenient = (theta_a <= (1 - 1e-5) * theta0) | (psi_a <= psi0 - 1e-5 * theta0)
+        return jnp.where(feasible & (slope < 0), armijo, lenient | armijo) & jnp.isfinite(psi_a)
+
+    if options.unrolled:  # reverse-differentiated: all candidates at once
+        ok = jax.vmap(acceptable)(alphas)
+        ap = jnp.where(jnp.any(ok), alphas[jnp.argmax(ok)], alphas[-1])
+    else:  # backtrack one candidate at a time (usually the first is taken)
+        def untried(c):
+            return ~c[1] & (c[0] < _LINE_SEARCH_STEPS - 1)
+
+        def next_candidate(c):
+            return c[0] + 1, acceptable(alphas[c[0] + 1])
+
+        k_ls, _ = lax.while_loop(untried, next_candidate, (jnp.zeros((), jnp.int32), acceptable(alphas[0])))
+        ap = alphas[k_ls]
     z_new = z + ap * dz
     s_new = jnp.where(con_mask, s + ap * ds, 1.0)
     finite = jnp.all(jnp.isfinite(z_new)) & jnp.all(jnp.isfinite(s_new)) & jnp.all(jnp.isfinite(lam_new))
@@ -788,14 +928,58 @@ def solve(problem: Problem, options: SolverOptions = SolverOptions(), init: Gues
 _solve_jit = jax.jit(solve, static_argnames=("options",))
 
 
-def solve_problem(problem: Problem, options: SolverOptions | None = None, init: Guess | None = None) -> Solution:
+def batch_chunk(chunk, batch_size: int) -> int:
+    """Resolve a ``chunk`` argument: how many batch members run in lock step (vmapped).
+
+    ``"auto"`` is 1 on the CPU and the whole batch on an accelerator.  On the
+    CPU the problems are small, XLA runs batched small operations at a low
+    fraction of peak, and a vmapped ``while_loop`` runs every member for as
+    many iterations as its slowest one; one member at a time (``lax.map``)
+    lets each stop at its own iteration count, which measured ~3× the
+    throughput of full vmap at batch 64 (``benchmarks/solve.py``).  On a
+    GPU the batch is the parallelism, so it is vmapped whole.
+    """
+    if chunk == "auto":
+        return 1 if jax.default_backend() == "cpu" else max(int(batch_size), 1)
+    if chunk is None:
+        return max(int(batch_size), 1)
+    if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
+        raise ValueError(f"chunk must be a positive integer, None (vmap the whole batch) or 'auto', got {chunk!r}")
+    return int(chunk)
+
+
+def map_batch(fn, xs, chunk: int):
+    """``fn`` over the leading axis of the pytree ``xs``: ``chunk`` members at a time vmapped, chunks in sequence."""
+    size = jax.tree_util.tree_leaves(xs)[0].shape[0]
+    if chunk >= size:
+        return jax.vmap(fn)(xs)
+    return lax.map(fn, xs, batch_size=None if chunk == 1 else chunk)
+
+
+def _solve_batch(problem, init, options, chunk):
+    return map_batch(lambda a: solve(a[0], options, a[1]), (problem, init), chunk)
+
+
+_solve_batch_jit = jax.jit(_solve_batch, static_argnames=("options", "chunk"))
+
+
+def solve_problem(problem: Problem, options: SolverOptions | None = None, init: Guess | None = None, *,
+                  chunk: int | str | None = "auto") -> Solution:
     """Validated, compiled entry point for a concrete problem (batched along leading axes).
 
     Sizes the slots tightly when ``options`` leaves them open, checks shapes and
-    finiteness before compiling, and vmaps over any leading batch axes.
+    finiteness before compiling, and maps over any leading batch axes.
+
+    Args:
+        problem: a :class:`~jaxmpc.Problem`, optionally with leading batch axes.
+        options: :class:`SolverOptions`.
+        init: optional :class:`Guess` (with the same batch axes).
+        chunk: batch members solved in lock step (vmapped); chunks run in
+            sequence.  ``None`` vmaps the whole batch; ``"auto"`` (default)
+            picks per backend (:func:`batch_chunk`).  Results do not depend on it.
 
     Raises:
-        ValueError: for malformed problems (wrong shapes, NaN data).
+        ValueError: for malformed problems (wrong shapes, NaN data) or a bad ``chunk``.
     """
     _validate_problem(problem)
     options = SolverOptions() if options is None else options
@@ -804,10 +988,15 @@ def solve_problem(problem: Problem, options: SolverOptions | None = None, init: 
         options = dataclasses.replace(options, max_slots=options.max_slots or slots,
                                       max_footholds=options.max_footholds or holds)
     batch = np.shape(problem.x0)[:-1]
-    fn = lambda p, g: _solve_jit(p, options=options, init=g)  # noqa: E731
-    for _ in batch:
-        fn = jax.vmap(fn)
-    return fn(problem, init)
+    if not batch:
+        return _solve_jit(problem, options=options, init=init)
+    size = int(np.prod(batch))
+    chunk = batch_chunk(chunk, size)
+    flat = lambda a: None if a is None else jnp.reshape(a, (size,) + jnp.shape(a)[len(batch):])  # noqa: E731
+    is_none = lambda a: a is None  # noqa: E731
+    out = _solve_batch_jit(jax.tree_util.tree_map(flat, problem, is_leaf=is_none),
+                           jax.tree_util.tree_map(flat, init, is_leaf=is_none), options=options, chunk=chunk)
+    return jax.tree_util.tree_map(lambda a: jnp.reshape(a, batch + a.shape[1:]), out)
 
 
 def _validate_problem(problem: Problem) -> None:

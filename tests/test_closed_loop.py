@@ -106,7 +106,8 @@ def batch_scenarios():
 
 @pytest.fixture(scope="module")
 def batch(batch_scenarios):
-    return simulate_batch(stack_scenarios(batch_scenarios), CONFIG)
+    # The whole batch vmapped (chunk=None), so batch-vs-single compares two different programs.
+    return simulate_batch(stack_scenarios(batch_scenarios), CONFIG, chunk=None)
 
 
 # ----------------------------------------------------------------------------
@@ -210,6 +211,16 @@ def test_batch_equals_single(batch, batch_scenarios):
             f"batch member {b} differs from its single rollout"
         assert np.array_equal(member.log.status, alone.log.status)
         assert np.mean(member_its["log"] != alone_its["log"]) <= 0.25  # mostly identical
+
+
+def test_mapped_batch_equals_vmapped(batch, batch_scenarios):
+    """The default on the CPU (one rollout after another, lax.map) gives the vmapped batch's rollouts."""
+    mapped = simulate_batch(stack_scenarios(batch_scenarios), CONFIG)
+    a, _ = _split_iterations(jax.tree_util.tree_map(np.asarray, mapped))
+    b, _ = _split_iterations(jax.tree_util.tree_map(np.asarray, batch))
+    assert tree_allclose(a, b, rtol=BATCH_TOL, atol=BATCH_TOL)
+    with pytest.raises(ValueError, match="chunk"):
+        simulate_batch(stack_scenarios(batch_scenarios), CONFIG, chunk=0)
 
 
 def test_batch_follows_time_varying_commands(batch):

@@ -107,10 +107,13 @@ def test_vmap_equals_single_solves(solve8, solve8_batch):
     batch = solve8_batch(stack(problems))
     assert np.all(np.isfinite(np.asarray(batch.X)))
     status = np.asarray(batch.status)
-    for k in range(0, 64, 9):
+    for k in range(64):
         single = solve8(problems[k])
-        np.testing.assert_allclose(np.asarray(batch.U[k]), np.asarray(single.U), atol=VMAP_TOL, rtol=VMAP_TOL)
-        assert int(batch.iterations[k]) == int(single.iterations)
+        # Normwise: ‖ΔU‖∞ / ‖U‖∞ (U mixes metres and ~80 N forces).  Measured max 5.8e-11.
+        err = float(jnp.max(jnp.abs(batch.U[k] - single.U)) / jnp.max(jnp.abs(single.U)))
+        assert err <= VMAP_TOL, (k, err)
+        # Iteration counts may differ: a step-acceptance or Hessian-choice test that sits on
+        # its threshold can tip either way by round-off (measured 4 of 64 differ by 2–6).
         assert int(batch.status[k]) == int(single.status)
     # These mix high speeds, yaw rates and ±0.3 rad tilts; the issue asks ≥ 99.5 % on the
     # full study (benchmarks/solve.py reports it).  Measured here: 64/64 or 63/64.
@@ -137,6 +140,13 @@ def test_perturbed_problems_agree_with_trust_constr(gait):
         peer = solve_trust_constr(problems[k])
         if peer.success:
             np.testing.assert_allclose(float(sol.objective[k]), peer.objective, rtol=1e-5)
+
+
+def test_bad_chunk_is_rejected():
+    p = jaxmpc.scenario_problem("trot", 1.0, seed=1)
+    for chunk in (0, -2, 1.5, "fast"):
+        with pytest.raises(ValueError, match="chunk"):
+            sv.solve_problem(stack([p, p]), chunk=chunk)
 
 
 def test_failures_report_status_not_nan(solve8_batch):
@@ -176,6 +186,59 @@ def test_structured_derivatives_match_autodiff():
         for name in ("f", "g", "grad_l", "hess_l", "jac_g"):
             x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
             np.testing.assert_allclose(x, y, atol=1e-10 * max(1.0, np.abs(y).max()), err_msg=name)
+
+
+def test_closed_form_stage_jacobians_match_autodiff():
+    """A_i, B_i of (9)–(10) in closed form equal jacfwd, away from zero yaw and with the midpoint arm."""
+    p = jaxmpc.scenario_problem("rotary_gallop", 1.5, 0.8, phase_index=2, seed=4)
+    for lag in (0.0, 0.5):
+        q = p._replace(arm_lag=jnp.asarray(lag))
+        lay = sv.layout(q, 16, 6)
+        data = sv._stage_data(q)
+        idx, w, c = sv._selection(q, lay)
+        z = sv._encode(sv.Guess(q.xd.at[0].set(q.x0), q.uref), q, lay)
+        V = w * jnp.concatenate([z, jnp.zeros(1)])[idx] + c
+        Xs = jnp.asarray(np.random.default_rng(0).normal(size=(q.dt.shape[0], 12))) * 0.5
+        A, B = sv._stage_jacobians(Xs, V, data, q)
+        A2, B2 = jax.vmap(jax.jacfwd(sv._stage_next, argnums=(0, 1)), in_axes=(0, 0, 0, None))(Xs, V, data, q)
+        np.testing.assert_allclose(np.asarray(A), np.asarray(A2), atol=1e-12)
+        np.testing.assert_allclose(np.asarray(B), np.asarray(B2), atol=1e-12)
+
+
+def test_gauss_newton_part_is_jtwj_of_the_rollout():
+    """hess_gn = 2 Jᵀ W J of the weighted residuals (X − x_d, U − u_ref) plus the reach curvature Σ μ/l ∂rᵀ∂r."""
+    p = jaxmpc.scenario_problem("bound_flight", 1.2, 0.5, phase_index=1, seed=2)
+    lay = sv.layout(p, 16, 4)
+    z = sv._encode(sv.Guess(p.xd.at[0].set(p.x0), p.uref), p, lay) + 0.01
+    lam = jnp.linspace(0.1, 2.0, 5 * 16)
+    active = (p.dt > 0).astype(z.dtype)
+    wx = jnp.concatenate([active.at[0].set(0.0)[:, None] * p.Q[None, :], p.QT[None, :]], axis=0)
+
+    def residual(zz):
+        X, U = sv._decode(zz, p, lay)
+        return jnp.concatenate([(jnp.sqrt(wx) * (X - p.xd)).reshape(-1),
+                                (jnp.sqrt(active[:, None] * p.R[None, :]) * (U - p.uref)).reshape(-1)])
+
+    def arms(zz):
+        X, U = sv._decode(zz, p, lay)
+        return U.reshape(-1, 4, 2, 3)[lay.slot_stage, lay.slot_foot, 0, :]
+
+    J = jax.jacfwd(residual)(z)
+    G = jax.jacfwd(arms)(z)  # (S, 3, n)
+    mu = jnp.where(lay.slot_valid, lam[4 * 16:], 0.0) / p.lmax
+    expected = 2 * J.T @ J + jnp.einsum("s,san,sam->nm", mu, G, G)
+    got = sv._derivatives(z, lam, p, lay).hess_gn
+    np.testing.assert_allclose(np.asarray(got), np.asarray(expected), atol=1e-10 * float(jnp.abs(expected).max()))
+
+
+def test_structured_barrier_matches_dense():
+    p = jaxmpc.scenario_problem("trot", 1.0, seed=5)
+    lay = sv.layout(p, 16, 4)
+    z = sv._encode(sv.Guess(p.xd.at[0].set(p.x0), p.uref), p, lay)
+    der = sv._derivatives(z, jnp.ones(80), p, lay)
+    D = jnp.linspace(0.5, 3.0, 80)
+    dense = (der.jac_g.T * D[None, :]) @ der.jac_g
+    np.testing.assert_allclose(np.asarray(sv._barrier(der.jac_g, D, z.shape[0])), np.asarray(dense), atol=1e-12)
 
 
 @pytest.mark.parametrize("case", ["A", "B", "C", "D"])
