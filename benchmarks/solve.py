@@ -606,8 +606,9 @@ def throughput_two_processes(gait, N, K, pool_n, B, reps, processes=2):
     return wall / reps, sum(r[1] for r in results), len(cores)
 
 
-# Batches above this are not run with the whole batch vmapped (minutes per call, and slower than lax.map).
-_VMAP_MAX_BATCH = 1024
+# Batches above this are not run vmapped, whole or in chunks of 8 (slower than lax.map at every batch
+# measured, and minutes per call at 1024 and above).
+_VMAP_MAX_BATCH = 256
 
 
 def sec_throughput(sz: Sizes, gait: str, N: int, K: int) -> dict:
@@ -622,7 +623,7 @@ def sec_throughput(sz: Sizes, gait: str, N: int, K: int) -> dict:
     for B in sz.batches:
         P, G = _batch_inputs(problems, B)
         for mode, chunk in modes:
-            if chunk is None and B > _VMAP_MAX_BATCH:
+            if chunk != 1 and B > _VMAP_MAX_BATCH:
                 rows.append([B, mode, "", "not run", "", "", "", "", ""])
                 continue
             if chunk == 8 and B < 16:
