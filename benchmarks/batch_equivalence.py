@@ -6,7 +6,9 @@ Run from the repository root::
 
 The batch is the closed-loop benchmark's Monte-Carlo push sweep
 (``benchmarks/closed_loop.py``: trot, 10 s, speeds 0.5–1.5 m/s, one push of up
-to 10 N s each), run by ``simulate_batch`` as one compiled, vmapped call.
+to 10 N s each), run by ``simulate_batch(..., chunk=None)`` as one compiled call with the whole
+batch vmapped (the CPU default, one rollout after another, runs the same code
+as a single rollout, so it would be the weaker check).
 Evenly spaced members are then run alone by ``simulate`` and compared leaf by
 leaf: final truth state and every accumulated statistic except the solver
 iteration counts (round-off may change how many iterations a member takes to
@@ -47,7 +49,7 @@ def main(argv=None) -> int:
     config = jaxmpc.LoopConfig(duration=DURATION, log="summary")
     batch = sweep(args.batch)
     t0 = time.perf_counter()
-    out = jax.block_until_ready(jaxmpc.simulate_batch(batch, config))
+    out = jax.block_until_ready(jaxmpc.simulate_batch(batch, config, chunk=None))
     batch_s = time.perf_counter() - t0
     print(f"batch of {args.batch}: {batch_s:.1f} s (compile included)", file=sys.stderr, flush=True)
     picks = np.unique(np.linspace(0, args.batch - 1, args.members).round().astype(int))
@@ -73,7 +75,8 @@ def main(argv=None) -> int:
     lines = ["# Batch equals single: the closed loop under vmap", "",
              f"Written by `benchmarks/batch_equivalence.py` on {started}. Do not edit by hand.", "",
              f"{args.batch} trot rollouts of {DURATION:g} s with different speeds and pushes (the closed-loop "
-             f"benchmark's sweep) in one `simulate_batch` call ({batch_s:.0f} s including compilation, "
+             f"benchmark's sweep) in one `simulate_batch(..., chunk=None)` call, the whole batch vmapped "
+             f"({batch_s:.0f} s including compilation, "
              f"jax {info['jax']}, float64, {info['cpu_model']}, {info['cores']} cores); {len(picks)} evenly spaced "
              "members re-run alone with `simulate`. Compared: final truth state and every accumulated "
              "statistic except the solver iteration counts.", "",

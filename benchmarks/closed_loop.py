@@ -130,6 +130,41 @@ def measure_batch(batch: int, share: bool, chunk: int | None = 1) -> dict:
     return res
 
 
+def _two_process_worker(core, batch, members, repeats, conn):
+    """One pinned process of the two-process run: its share of the sweep, compiled, timed on "go"."""
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {core})
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jaxmpc
+    from jaxmpc._closed_loop import _closed_loop_batch_jit, _prepare
+
+    full = sweep(batch)
+    scenario = jax.tree_util.tree_map(lambda a: np.asarray(a)[np.asarray(members)], full)
+    config = jaxmpc.LoopConfig(duration=DURATION, log="summary")
+    scenario, config = _prepare(scenario, config, batched=True)
+    out = jax.block_until_ready(_closed_loop_batch_jit(scenario, config=config, chunk=1))
+    conn.send("ready")
+    assert conn.recv() == "go"
+    for _ in range(repeats):
+        out = jax.block_until_ready(_closed_loop_batch_jit(scenario, config=config, chunk=1))
+    conn.send(int(np.asarray(out.stats.fallen).sum()))
+
+
+def measure_two_processes(batch: int, repeats: int = 2, processes: int = 2) -> dict:
+    """The sweep of ``batch`` rollouts split over ``processes`` processes pinned to one core each."""
+    from benchmarks.solve import run_pinned, usable_cores
+
+    cores = usable_cores(processes)
+    args = [(cores[i], batch, list(range(i, batch, len(cores))), repeats) for i in range(len(cores))]
+    wall, fallen = run_pinned(_two_process_worker, args, 3600, "closed-loop")
+    per = wall / repeats
+    return {"batch": batch, "processes": len(cores), "repeats": repeats, "median_s": per,
+            "robot_s_per_s": batch * DURATION / per, "fallen": int(sum(fallen))}
+
+
 def ipopt_in_loop(problems, running, loop_s: float, solver_s: float) -> dict:
     """IPOPT's robot-s/s if it replaced jaxmpc's solver in the batch-1 loop (same problems)."""
     from benchmarks.peers import solve_ipopt
@@ -148,7 +183,8 @@ def ipopt_in_loop(problems, running, loop_s: float, solver_s: float) -> dict:
             "median_ms": 1e3 * float(np.median(times)), "loop_s": loop, "robot_s_per_s": DURATION / loop}
 
 
-def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, started: str, total_s: float) -> str:
+def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, started: str, total_s: float,
+           two: dict | None = None) -> str:
     from benchmarks._machine import machine_table
 
     lines = [
@@ -178,9 +214,14 @@ def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, sta
         lines.append(f"| {r['batch']} | {mode} | {r['robot_s_per_s']:.1f} | {r['median_s']:.3f} ({r['min_s']:.3f}–"
                      f"{r['max_s']:.3f}) | {r['repeats']} | {r['first_call_s']:.1f} | {share} | {r['fallen']} | "
                      f"{r['failures']} | {r['iterations_mean']:.2f} ({r['max_iterations']}) |")
-    best = max(results, key=lambda r: r["robot_s_per_s"])
+    if two is not None:
+        lines.append(f"| {two['batch']} | {two['processes']} processes pinned to one core each, lax.map in each | "
+                     f"{two['robot_s_per_s']:.1f} | {two['median_s']:.3f} (mean) | {two['repeats']} | | | "
+                     f"{two['fallen']} | | |")
+    best = max(results + ([two] if two else []), key=lambda r: r["robot_s_per_s"])
     one = next(r for r in results if r["batch"] == 1)
-    lines += ["", f"Best: {best['robot_s_per_s']:.1f} robot-s/s at batch {best['batch']} "
+    where = f"batch {best['batch']}" + (f" on {best['processes']} processes" if "processes" in best else "")
+    lines += ["", f"Best: {best['robot_s_per_s']:.1f} robot-s/s at {where} "
               f"({best['robot_s_per_s'] / TARGET:.2f}× the target). Solver share: the solver re-run (in the same "
               "mode) on every phase's batch of logged problems, over the loop's wall time (the rest is the RK4 truth "
               f"model, problem building and the scan); not measured above batch {SHARE_MAX_BATCH}.", ""]
@@ -192,7 +233,7 @@ def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, sta
                   "jaxmpc ÷ peer |", "| --- | --- | --- | --- | --- | --- | --- | --- |",
                   f"| jaxmpc, batch 1 | {one['solves']} | {one['solves'] - one['failures']} | "
                   f"{one['iterations_mean']:.2f} | — | {one['median_s']:.3f} | {one['robot_s_per_s']:.1f} | 1 |",
-                  f"| jaxmpc, batch {best['batch']} | | | | | | {best['robot_s_per_s']:.1f} | "
+                  f"| jaxmpc, {where} | | | | | | {best['robot_s_per_s']:.1f} | "
                   f"{best['robot_s_per_s'] / ipopt['robot_s_per_s']:.1f} vs IPOPT |",
                   f"| IPOPT | {ipopt['solves']} | {ipopt['converged']} | {ipopt['iterations_mean']:.2f} | "
                   f"{ipopt['median_ms']:.2f} | {ipopt['loop_s']:.3f} | {ipopt['robot_s_per_s']:.1f} | "
@@ -205,6 +246,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help=f"batches {QUICK_BATCHES}")
     ap.add_argument("--batches", default=None, help="comma-separated batch sizes (overrides the default list)")
     ap.add_argument("--no-ipopt", action="store_true", help="skip the IPOPT-in-the-loop peer")
+    ap.add_argument("--no-two-processes", action="store_true", help="skip the two-process row")
     ap.add_argument("--out", default=None, help="results file (default: the closed-loop section of "
                                                 "benchmarks/RESULTS.md; with --quick <tmp>/RESULTS_closed_loop_quick.md)")
     args = ap.parse_args(argv)
@@ -242,7 +284,16 @@ def main(argv=None) -> int:
         r = measure_batch(b, share=False, chunk=None)
         log(f"   {r['robot_s_per_s']:.1f} robot-s/s, median {r['median_s']:.3f} s over {r['repeats']}")
         results.append(r)
-    text = report(results, ipopt, info, args.quick, started, time.perf_counter() - t_all)
+    two = None
+    if not args.no_two_processes:
+        b2 = max(batches)
+        log(f"== batch {b2} on two pinned processes")
+        try:
+            two = measure_two_processes(b2)
+            log(f"   {two['robot_s_per_s']:.1f} robot-s/s")
+        except Exception as err:  # noqa: BLE001  (reported, the rest of the run stands)
+            log(f"   two-process run failed: {err!r}")
+    text = report(results, ipopt, info, args.quick, started, time.perf_counter() - t_all, two)
     if args.out:
         out = pathlib.Path(args.out)
         out.write_text(text, encoding="utf-8")
