@@ -16,6 +16,7 @@ from jaxmpc._closed_loop import Rollout as Rollout
 from jaxmpc._closed_loop import RolloutStats as RolloutStats
 from jaxmpc._closed_loop import Scenario as Scenario
 from jaxmpc._closed_loop import closed_loop as closed_loop
+from jaxmpc._closed_loop import closed_loop_batch as closed_loop_batch
 from jaxmpc._closed_loop import constant_commands as constant_commands
 from jaxmpc._closed_loop import make_pushes as make_pushes
 from jaxmpc._closed_loop import ramp_commands as ramp_commands

@@ -70,6 +70,7 @@ __all__ = [
     "Scenario",
     "SEEDS",
     "closed_loop",
+    "closed_loop_batch",
     "constant_commands",
     "make_pushes",
     "ramp_commands",
@@ -639,7 +640,24 @@ def _division_loop(state, footholds, contact, forces, t0, seg, running, fallen0,
     return state, fallen, fall_time, outs
 
 
+class _PreSolve(NamedTuple):
+    # what the phase step computes before the solve and needs after it
+    t: Array
+    running: Array
+    measured: Array
+    problem: Problem
+    init: Guess
+    hz: Any  # the horizon's structure (arrays)
+    n_first: Array
+
+
 def _step(carry: _Carry, scenario: Scenario, config: LoopConfig):
+    pre = _before_solve(carry, scenario, config)
+    sol, plan, failed = _solve_phase(pre.problem, pre.init, config)
+    return _after_solve(carry, scenario, config, pre, sol, plan, failed)
+
+
+def _before_solve(carry: _Carry, scenario: Scenario, config: LoopConfig) -> _PreSolve:
     table = scenario.gait
     state, stats = carry.state, carry.stats
     dtype = state.p.dtype
@@ -656,8 +674,15 @@ def _step(carry: _Carry, scenario: Scenario, config: LoopConfig):
     feet_solve = jnp.where(running, carry.footholds, feet_solve)
     problem, hz = _build(x_solve, feet_solve, table, carry.phase, t, carry.yaw_d, scenario, config)
     init = _initial_guess(problem, hz, config, carry.shifted, carry.has_prev)
-    sol, plan, failed = _solve_phase(problem, init, config)
-    n_first = _stages_in_first_phase(hz)
+    return _PreSolve(t=t, running=running, measured=measured, problem=problem, init=init, hz=hz,
+                     n_first=_stages_in_first_phase(hz))
+
+
+def _after_solve(carry: _Carry, scenario: Scenario, config: LoopConfig, pre: _PreSolve, sol, plan, failed):
+    table = scenario.gait
+    state, stats = carry.state, carry.stats
+    dtype = state.p.dtype
+    t, running, measured, problem, hz, n_first = pre.t, pre.running, pre.measured, pre.problem, pre.hz, pre.n_first
 
     # Touchdown: feet landing now take the plan's foothold; the others keep theirs.
     r0 = plan.U[0].reshape(4, 2, 3)[:, 0, :]
@@ -745,11 +770,32 @@ def closed_loop(scenario: Scenario, config: LoopConfig) -> Rollout:
     """
     if not config.resolved:
         raise ValueError("closed_loop needs a resolved LoopConfig (see resolve_config)")
-    state = jax.tree_util.tree_map(jnp.asarray, scenario.state)
+    carry = _initial_carry(scenario, config)
+
+    def body(c, _):
+        c, record = _step(c, scenario, config)
+        return c, _outputs(record, config)
+
+    carry, (log, saved) = lax.scan(body, carry, None, length=config.n_iterations)
+    return Rollout(stats=carry.stats, final=carry.state, initial=_initial_state(scenario), log=log, saved=saved)
+
+
+def _initial_state(scenario: Scenario) -> TruthState:
+    return jax.tree_util.tree_map(jnp.asarray, scenario.state)
+
+
+def _outputs(record, config: LoopConfig):
+    log = record if config.log == "full" else None
+    saved = config.save_fn(record) if config.save_fn is not None else None
+    return log, saved
+
+
+def _initial_carry(scenario: Scenario, config: LoopConfig) -> _Carry:
+    state = _initial_state(scenario)
     dtype = state.p.dtype
     T = config.n_stages
     yaw0 = rot_to_euler(state.rotation)[2]
-    carry = _Carry(
+    return _Carry(
         state=state,
         footholds=jnp.asarray(scenario.footholds, dtype),
         cycle=jnp.zeros((), jnp.int32),
@@ -762,14 +808,39 @@ def closed_loop(scenario: Scenario, config: LoopConfig) -> Rollout:
         stats=_initial_stats(dtype),
     )
 
+
+def closed_loop_batch(scenario: Scenario, config: LoopConfig, chunk: int) -> Rollout:
+    """A batch of closed loops: the solves ``chunk`` at a time, everything else vmapped.
+
+    Same results as ``jax.vmap(closed_loop)`` (no validation; see
+    :func:`closed_loop`).  The truth model, problem building and logging are
+    many small elementwise operations that batch well; the solver's
+    iterations do not (a vmapped ``while_loop`` runs as long as its slowest
+    member), so every phase's batch of solves runs through
+    :func:`~jaxmpc.map_batch`, ``chunk`` problems in lock step.
+
+    Args:
+        scenario: a :class:`Scenario` with one leading batch axis.
+        config: a resolved :class:`LoopConfig`.
+        chunk: solves vmapped together (≥ the batch: the whole batch).
+
+    Returns:
+        A :class:`Rollout` with a leading batch axis.
+    """
+    if not config.resolved:
+        raise ValueError("closed_loop_batch needs a resolved LoopConfig (see resolve_config)")
+    carry = jax.vmap(lambda sc: _initial_carry(sc, config))(scenario)
+
     def body(c, _):
-        c, record = _step(c, scenario, config)
-        log = record if config.log == "full" else None
-        saved = config.save_fn(record) if config.save_fn is not None else None
-        return c, (log, saved)
+        pre = jax.vmap(lambda cc, sc: _before_solve(cc, sc, config))(c, scenario)
+        sol, plan, failed = map_batch(lambda a: _solve_phase(a[0], a[1], config), (pre.problem, pre.init), chunk)
+        c, record = jax.vmap(lambda cc, sc, pp, so, pl, fa: _after_solve(cc, sc, config, pp, so, pl, fa))(
+            c, scenario, pre, sol, plan, failed)
+        return c, jax.vmap(lambda r: _outputs(r, config))(record)
 
     carry, (log, saved) = lax.scan(body, carry, None, length=config.n_iterations)
-    return Rollout(stats=carry.stats, final=carry.state, initial=state, log=log, saved=saved)
+    return Rollout(stats=carry.stats, final=carry.state, initial=jax.vmap(_initial_state)(scenario), log=log,
+                   saved=saved)
 
 
 # ---------------------------------------------------------------------------
@@ -951,7 +1022,7 @@ _closed_loop_jit = jax.jit(closed_loop, static_argnames=("config",))
 
 
 def _batched(scenario: Scenario, config: LoopConfig, chunk: int) -> Rollout:
-    return map_batch(lambda s: closed_loop(s, config), scenario, chunk)
+    return closed_loop_batch(scenario, config, chunk)
 
 
 _closed_loop_batch_jit = jax.jit(_batched, static_argnames=("config", "chunk"))
@@ -1020,11 +1091,13 @@ def simulate_batch(scenario: Scenario, config: LoopConfig = LoopConfig(), *, tim
             (:func:`stack_scenarios`).
         config: :class:`LoopConfig` shared by the batch.
         timing: ``"none"`` or ``"total"`` (wall time of the whole batch).
-        chunk: rollouts run in lock step (vmapped); chunks run in sequence
-            (``lax.map``).  ``None`` vmaps the whole batch; ``"auto"``
-            (default) is 1 on the CPU, where each rollout's solves then stop
-            at their own iteration counts, and the whole batch on an
-            accelerator (:func:`jaxmpc.batch_chunk`).  Results do not depend on it.
+        chunk: solves run in lock step (vmapped) at each phase; chunks run in
+            sequence (``lax.map``), while the truth model and everything else
+            is vmapped over the whole batch (:func:`closed_loop_batch`).
+            ``None``: the whole batch vmapped; ``"auto"`` (default): 1 on the
+            CPU, where each solve then stops at its own iteration count, the
+            whole batch on an accelerator (:func:`jaxmpc.batch_chunk`).
+            Results do not depend on it.
 
     Returns:
         A :class:`Rollout` with a leading batch axis on every array.

@@ -951,7 +951,7 @@ def batch_chunk(chunk, batch_size: int) -> int:
 def map_batch(fn, xs, chunk: int):
     """``fn`` over the leading axis of the pytree ``xs``: ``chunk`` members at a time vmapped, chunks in sequence."""
     size = jax.tree_util.tree_leaves(xs)[0].shape[0]
-    if chunk >= size:
+    if chunk >= size and chunk > 1:
         return jax.vmap(fn)(xs)
     return lax.map(fn, xs, batch_size=None if chunk == 1 else chunk)
 
