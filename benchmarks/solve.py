@@ -538,7 +538,7 @@ def _peers_block(problems, cold, label, sz: Sizes):
 
 def _repeats(sz: Sizes, batch: int) -> int:
     """Timed repeats of a batch: fewer for the largest batches (each call takes tens of seconds)."""
-    return sz.repeats if batch <= 256 else min(sz.repeats, 3 if batch <= 1024 else 2)
+    return sz.repeats if batch <= 256 else min(sz.repeats, 3 if batch <= 1024 else 1)
 
 
 def time_single_solves(problems, options, label: str):
@@ -606,9 +606,9 @@ def throughput_two_processes(gait, N, K, pool_n, B, reps, processes=2):
     return wall / reps, sum(r[1] for r in results), len(cores)
 
 
-# Batches above this are not run vmapped, whole or in chunks of 8 (slower than lax.map at every batch
-# measured, and minutes per call at 1024 and above).
-_VMAP_MAX_BATCH = 256
+# Batches above this are not run vmapped, whole or in chunks of 8: slower than lax.map at every batch
+# measured (16–256), and minutes per call at 1024 and above.
+_VMAP_MAX_BATCH = 64
 
 
 def sec_throughput(sz: Sizes, gait: str, N: int, K: int) -> dict:
