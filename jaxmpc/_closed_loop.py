@@ -839,6 +839,8 @@ def closed_loop_batch(scenario: Scenario, config: LoopConfig, chunk: int) -> Rol
         return c, jax.vmap(lambda r: _outputs(r, config))(record)
 
     carry, (log, saved) = lax.scan(body, carry, None, length=config.n_iterations)
+    # The scan stacks phases first; a Rollout batch has the rollout axis first.
+    log, saved = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), (log, saved))
     return Rollout(stats=carry.stats, final=carry.state, initial=jax.vmap(_initial_state)(scenario), log=log,
                    saved=saved)
 
