@@ -201,9 +201,9 @@ def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, sta
         machine_table(info).rstrip(), "",
         "## Robot-seconds per wall second", "",
         f"Target: ≥ {TARGET:g} robot-s/s (1,000 rollouts of 10 s in under a minute).", "",
-        "Rollouts run one after another inside the compiled call (`lax.map`, chunk 1: the default of "
-        "`simulate_batch` on the CPU, each rollout's solves stopping at their own iteration counts) or all "
-        "vmapped (chunk = batch: every phase's solves run as long as the slowest rollout's).", "",
+        "The truth model and problem building are vmapped over the batch; each phase's solves run one after "
+        "another (`lax.map`, chunk 1: the default of `simulate_batch` on the CPU, each solve stopping at its own "
+        "iteration count) or all vmapped (chunk = batch: every solve runs as long as the slowest).", "",
         "| batch | rollouts in lock step | robot-s/s | wall s median (min–max) | repeats | first call s (compile + run) | "
         "solver share | fallen | failed solves | iterations mean (max) |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
