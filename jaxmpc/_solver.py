@@ -375,11 +375,6 @@ def _stage_next(x, v, d: _StageData, problem: Problem):
                              arm_lag_of(problem))
 
 
-def _stage_reach(x, v, d: _StageData, problem: Problem):
-    r = _stage_input(x, v, d).reshape(4, 2, 3)[:, 0, :]
-    return (jnp.sum((r - d.hips_w) ** 2, axis=-1) - problem.lmax**2) / (2 * problem.lmax)
-
-
 def _stage_data(problem: Problem) -> _StageData:
     T = problem.dt.shape[0]
     active = (problem.dt > 0).astype(problem.x0.dtype)
