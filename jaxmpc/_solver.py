@@ -384,31 +384,33 @@ def _stage_data(problem: Problem) -> _StageData:
                       hips_w=hips_w, node_weight=active.at[0].set(0.0))
 
 
-def _selection(problem: Problem, lay: Layout):
-    """Stage variables as a selection of z: ``v_i[a] = w_ia z[idx_ia] + c_ia``.
+def _slot_maps(lay: Layout, T: int, dtype):
+    """One-hot maps of the force slots: to stages ``(S, T)``, feet ``(S, 4)`` and footholds ``(S, P)``.
 
-    Returns:
-        ``(idx, w, c)``: (T, 20) int32 indices into z (n = "none": dropped),
-        (T, 20) weights (f_s for forces, 1 for footholds, 0 where unused) and
-        (T, 20) constants (kept footholds).
+    Slot s is stance stage-foot ``(slot_stage[s], slot_foot[s])``; invalid
+    (padding) slots map to nothing.  Products with these maps replace
+    gathers and scatters, so every per-slot quantity is a small dense
+    contraction.
     """
+    P = lay.hold_stage.shape[0]
+    valid = lay.slot_valid[:, None]
+    to_stage = ((lay.slot_stage[:, None] == jnp.arange(T)[None, :]) & valid).astype(dtype)
+    to_foot = (lay.slot_foot[:, None] == jnp.arange(4)[None, :]).astype(dtype)
+    hold = lay.hold_index[lay.slot_stage, lay.slot_foot]
+    to_hold = ((hold[:, None] == jnp.arange(P)[None, :]) & valid).astype(dtype)
+    return to_stage, to_foot, to_hold
+
+
+def _stage_variables(z, problem: Problem, lay: Layout):
+    """Stage variables ``v_i`` (T, 20): world forces (N) at the slots, foothold xy (m) of each stance."""
     T = problem.dt.shape[0]
     S, P = lay.slot_stage.shape[0], lay.hold_stage.shape[0]
-    n = 3 * S + 2 * P
-    dtype = problem.x0.dtype
-    # Force slot of each (stage, foot); −1 for swing.
-    slot_of = jnp.full((T * 4,), -1, jnp.int32).at[
-        jnp.where(lay.slot_valid, lay.slot_stage * 4 + lay.slot_foot, T * 4)].set(
-        jnp.arange(S, dtype=jnp.int32), mode="drop").reshape(T, 4)
-    f_idx = jnp.where(slot_of[..., None] >= 0, 3 * slot_of[..., None] + jnp.arange(3)[None, None, :], n)  # (T, 4, 3)
-    h_idx = jnp.where(lay.hold_index[..., None] >= 0, 3 * S + 2 * lay.hold_index[..., None] + jnp.arange(2)[None, None, :], n)
-    idx = jnp.concatenate([f_idx.reshape(T, 12), h_idx.reshape(T, 8)], axis=-1).astype(jnp.int32)
-    w = jnp.where(idx < n, 1.0, 0.0).astype(dtype)
-    w = w.at[:, :12].multiply(_force_scale(problem))
-    kept = problem.contact & (lay.hold_index < 0)
-    c_foot = jnp.where(kept[..., None], problem.footholds[None, :, :2], 0.0).reshape(T, 8)
-    c = jnp.concatenate([jnp.zeros((T, 12), dtype), c_foot], axis=-1)
-    return idx, w, c
+    to_stage, to_foot, _ = _slot_maps(lay, T, z.dtype)
+    F = jnp.einsum("st,sj,sb->tjb", to_stage, to_foot, _force_scale(problem) * z[: 3 * S].reshape(S, 3))
+    holds = z[3 * S:].reshape(P, 2)
+    foot = jnp.where((lay.hold_index >= 0)[..., None], holds[jnp.clip(lay.hold_index, 0, None)],
+                     problem.footholds[None, :, :2])
+    return jnp.concatenate([F.reshape(T, 12), foot.reshape(T, 8)], axis=-1)
 
 
 def _skew(v):
@@ -469,23 +471,31 @@ def _derivatives(z, lam, problem, lay) -> _Derivatives:
     """Objective, constraints and exact reduced derivatives, condensed with dense matmuls.
 
     Forward rollout of (9); forward sensitivities ``Z_{i+1} = A_i Z_i + B_i E_i``
-    (``E_i`` the one-hot selection of stage i's variables from z, so no scatter
-    runs per iteration); backward costates ``λ_i = ℓ_x + A_iᵀλ_{i+1} + c_xᵀμ_i``.
-    The cost (11)–(12) is a convex quadratic of (X, U) and the reach (23) of r,
-    and U is affine in (x_i, v_i), so the Gauss–Newton part is exactly
-    ``Jᵀ W J`` over the state rows ``Z_i`` and the stance lever-arm rows
-    ``∂r_ij/∂z`` (force rows are one-hot: a diagonal).  The only other curvature
-    is the costate-weighted torque of (5), ``wᵀ R_z(ψ)ᵀ Σ_j ρ_j × f_j``, whose
-    second derivatives in (ψ, ρ_j, f_j) are written in closed form below.
+    (``B_i E_i`` is B_i's columns placed at stage i's own slot and foothold
+    variables); backward costates ``λ_i = ℓ_x + A_iᵀλ_{i+1} + c_xᵀμ_i``.
+
+    Everything per foot is computed per force slot (stance stage-foot): swing
+    feet carry no force and their ``r`` is the constant ``r_ref``, so they add
+    no curvature.  The cost (11)–(12) is a convex quadratic of (X, U), the
+    reach (23) a quadratic of r, and U is affine in (x_i, v_i), so the
+    Gauss–Newton part is exactly ``Jᵀ W J`` over the state rows ``Z_i`` and the
+    stance lever-arm rows ``G_s = ∂r_s/∂z = E_foot,s − ∂p̂_i/∂z``.  Expanding
+    ``G_sᵀ W_s G_s`` leaves one dense product: the ``∂p̂ᵀ∂p̂`` part joins the
+    state weights, the foothold–state cross terms are a per-foothold sum and
+    the rest is diagonal.  The only other curvature is the costate-weighted
+    torque of (5), ``wᵀ R_z(ψ)ᵀ Σ_j ρ_j × f_j``, whose second derivatives in
+    (ψ, ρ_j, f_j) are written in closed form below; its force columns are
+    per-slot blocks and its ψ–ψ and ψ–ρ parts one ``(T, n)`` product.
     """
     T = problem.dt.shape[0]
-    S = lay.slot_stage.shape[0]
+    S, P = lay.slot_stage.shape[0], lay.hold_stage.shape[0]
     n = z.shape[0]
     dtype = z.dtype
+    fs = _force_scale(problem)
     data = _stage_data(problem)
-    idx, w, c = _selection(problem, lay)
-    E = w[..., None] * (idx[..., None] == jnp.arange(n)[None, None, :]).astype(dtype)  # (T, 20, n) one-hot
-    V = jnp.einsum("tan,n->ta", E, z) + c
+    to_stage, to_foot, to_hold = _slot_maps(lay, T, dtype)
+    valid = lay.slot_valid.astype(dtype)
+    V = _stage_variables(z, problem, lay)
 
     def forward(x, inp):
         x_next = _stage_next(x, inp[0], inp[1], problem)
@@ -495,7 +505,11 @@ def _derivatives(z, lam, problem, lay) -> _Derivatives:
     X = jnp.concatenate([problem.x0[None], X], axis=0)
     Xs = X[:-1]
     A, B = _stage_jacobians(Xs, V, data, problem)
-    BE = jnp.einsum("tab,tbn->tan", B, E)
+    # B_i's force columns at the slots (S, 12, 3) and foothold columns (S, 12, 2), per newton and metre.
+    B_f = jnp.einsum("st,sj,tajb->sab", to_stage, to_foot, B[:, :, :12].reshape(T, 12, 4, 3))
+    B_p = jnp.einsum("st,sj,tajc->sac", to_stage, to_foot, B[:, :, 12:].reshape(T, 12, 4, 2))
+    BE = jnp.concatenate([jnp.einsum("st,sab->tasb", to_stage, fs * B_f).reshape(T, 12, 3 * S),
+                          jnp.einsum("st,sk,sac->takc", to_stage, to_hold, B_p).reshape(T, 12, 2 * P)], axis=-1)
 
     def sensitivity(z_i, inp):
         a_i, be_i = inp
@@ -504,33 +518,29 @@ def _derivatives(z, lam, problem, lay) -> _Derivatives:
     Z_T, Zi = lax.scan(sensitivity, jnp.zeros((12, n), dtype), (A, BE), unroll=_UNROLL)  # Zi[i] = dx_i/dz
     Z = jnp.concatenate([Zi, Z_T[None]], axis=0)
 
-    # Stage quantities in the paper's variables.
-    cf = problem.contact.astype(dtype)[..., None]  # (T, 4, 1) stance
-    act = data.active[:, None, None]
-    Rm = problem.R.reshape(4, 2, 3)
-    uref = problem.uref.reshape(T, 4, 2, 3)
+    # Per-slot quantities in the paper's variables.
     U = jax.vmap(_stage_input)(Xs, V, data).reshape(T, 4, 2, 3)
-    r, f = U[:, :, 0], U[:, :, 1]
-    # ∂r_ij/∂z for stance feet: r = (p_j − p̂_i)_xy, −ẑ_i (swing r is the constant r_ref).
-    E_foot = jnp.concatenate([E[:, 12:].reshape(T, 4, 2, n), jnp.zeros((T, 4, 1, n), dtype)], axis=2)
-    G_r = cf[..., None] * (E_foot - Zi[:, None, :3, :])  # (T, 4, 3, n)
-    E_f = E[:, :12].reshape(T, 4, 3, n)  # ∂f_ij/∂z (zero for swing)
-    # Reach (23) per stage-foot, then at the slots.
-    d = r - data.hips_w
+    at_slot = lambda a: jnp.einsum("st,sj,tj...->s...", to_stage, to_foot, a)  # noqa: E731
+    r, f = at_slot(U[:, :, 0]), at_slot(U[:, :, 1])  # (S, 3)
+    uref = at_slot(problem.uref.reshape(T, 4, 2, 3))
+    Rm = to_foot @ problem.R.reshape(4, 6)  # (S, 6): weights of r_j, f_j
+    act = to_stage @ data.active  # (S,) 0 for padding slots
+    Zs = jnp.einsum("st,tan->san", to_stage, Zi)  # (S, 12, n) state sensitivity at the slot's stage
+    E_foot = jnp.concatenate([jnp.zeros((S, 2, 3 * S), dtype),
+                              jnp.einsum("sk,ac->sakc", to_hold, jnp.eye(2, dtype=dtype)).reshape(S, 2, 2 * P)],
+                             axis=-1)
+    G = jnp.concatenate([E_foot, jnp.zeros((S, 1, n), dtype)], axis=1) - Zs[:, :3]  # (S, 3, n) ∂r_s/∂z
+    # Reach (23) at the slots.
     lmax = problem.lmax
-    reach_all = (jnp.sum(d**2, axis=-1) - lmax**2) / (2 * lmax)  # (T, 4)
-    jac_reach_all = jnp.einsum("tja,tjan->tjn", d / lmax, G_r)
-    sel = (((lay.slot_stage * 4 + lay.slot_foot)[:, None] == jnp.arange(4 * T)[None, :])
-           & lay.slot_valid[:, None]).astype(dtype)  # (S, 4T)
-    jac_reach = sel @ jac_reach_all.reshape(4 * T, n)
-    reach_g = jnp.where(lay.slot_valid, sel @ reach_all.reshape(-1), -1.0)
-    mu = (sel.T @ lam[4 * S:]).reshape(T, 4)
+    d = r - at_slot(data.hips_w)
+    reach_g = jnp.where(lay.slot_valid, (jnp.sum(d**2, axis=-1) - lmax**2) / (2 * lmax), -1.0)
+    jac_reach = jnp.einsum("sa,san->sn", d / lmax, G)
+    mu = lam[4 * S:] * valid
     # Stage gradients of ℓ + μᵀc: through r (stance) and f.
-    dl_dr = cf * (2 * act * Rm[None, :, 0] * (r - uref[:, :, 0]) + mu[..., None] * d / lmax)  # (T, 4, 3)
+    dl_dr = 2 * act[:, None] * Rm[:, :3] * (r - uref[:, 0]) + mu[:, None] * d / lmax  # (S, 3)
+    dl_df = 2 * act[:, None] * Rm[:, 3:] * (f - uref[:, 1])
     lx = 2 * data.node_weight[:, None] * problem.Q[None, :] * (Xs - data.xd)
-    lx = lx.at[:, :3].add(-jnp.sum(dl_dr, axis=1))
-    lv = jnp.concatenate([(2 * act * Rm[None, :, 1] * (f - uref[:, :, 1])).reshape(T, 12),
-                          dl_dr[..., :2].reshape(T, 8)], axis=-1)
+    lx = lx.at[:, :3].add(-to_stage.T @ dl_dr)
 
     def backward(lam1, inp):
         lx_i, a_i = inp
@@ -539,38 +549,42 @@ def _derivatives(z, lam, problem, lay) -> _Derivatives:
     # costate[i] = λ_{i+1}, the multiplier of stage i's dynamics.
     _, costate = lax.scan(backward, 2 * problem.QT * (X[-1] - problem.xd[-1]), (lx, A), reverse=True,
                           unroll=_UNROLL)
-    grad_v = lv + jnp.einsum("tab,ta->tb", B, costate)
-    grad = jnp.einsum("ta,tan->n", grad_v, E)
+    cs = to_stage @ costate  # (S, 12)
+    grad = jnp.concatenate([(fs * (dl_df + jnp.einsum("sab,sa->sb", B_f, cs))).reshape(-1),
+                            (to_hold.T @ (dl_dr[:, :2] + jnp.einsum("sac,sa->sc", B_p, cs))).reshape(-1)])
 
-    # Gauss–Newton part: state rows, lever-arm rows (cost and reach curvature), force diagonal.
+    # Gauss–Newton part.  W_r = lever-arm weights (cost and reach curvature).
+    Wr = valid[:, None] * (2 * act[:, None] * Rm[:, :3] + mu[:, None] / lmax)  # (S, 3)
     Wx = 2 * jnp.concatenate([data.node_weight[:, None] * problem.Q[None, :], problem.QT[None]], axis=0)  # (T+1, 12)
-    Wr = cf * (2 * act * Rm[None, :, 0] + mu[..., None] / lmax)  # (T, 4, 3)
+    Wx = Wx.at[:T, :3].add(to_stage.T @ Wr)  # the ∂p̂ᵀ W_r ∂p̂ part of G_sᵀ W_r G_s
     Zf = Z.reshape(-1, n)
-    Gf = G_r.reshape(-1, n)
-    H_gn = (Zf * Wx.reshape(-1, 1)).T @ Zf + (Gf * Wr.reshape(-1, 1)).T @ Gf
-    H_gn = H_gn + jnp.diag(jnp.einsum("tja,tjan->n", 2 * act * Rm[None, :, 1], E_f**2))
+    H_gn = (Zf * Wx.reshape(-1, 1)).T @ Zf
+    cross = -jnp.einsum("sk,sa,san->kan", to_hold, Wr[:, :2], Zs[:, :2]).reshape(2 * P, n)  # E_footᵀ W_r (−∂p̂)
+    cross = jnp.concatenate([jnp.zeros((3 * S, n), dtype), cross], axis=0)
+    diag = jnp.concatenate([(2 * fs**2 * act[:, None] * Rm[:, 3:]).reshape(-1), (to_hold.T @ Wr[:, :2]).reshape(-1)])
+    H_gn = H_gn + cross + cross.T + jnp.diag(diag)
 
     # Torque curvature: s_i = a·Σ_j ρ_j × f_j with a = R_z(ψ) w, w = (Δt²/2 λ_Θ + Δt λ_ω)/Ī,
     # ρ_j = r_j − arm_lag Δt ṗ.  ∂²s/∂ρ∂f = −[a]×, ∂²s/∂ψ∂ρ_j = f_j × a', ∂²s/∂ψ∂f_j = a' × ρ_j,
     # ∂²s/∂ψ² = Σ_j a''·(ρ_j × f_j), with a' = e_z × a and a'' = e_z × a'.
     dt = problem.dt
     wv = (0.5 * dt[:, None] ** 2 * costate[:, 3:6] + dt[:, None] * costate[:, 9:12]) / problem.inertia[None, :]
-    a = jax.vmap(lambda ang, v: rot_z(ang) @ v)(Xs[:, 5], wv)  # (T, 3)
+    a = to_stage @ jax.vmap(lambda ang, v: rot_z(ang) @ v)(Xs[:, 5], wv)  # (S, 3)
     zero = jnp.zeros_like(a[:, 0])
     a1 = jnp.stack([-a[:, 1], a[:, 0], zero], axis=-1)
     a2 = jnp.stack([-a[:, 0], -a[:, 1], zero], axis=-1)
-    lag = (arm_lag_of(problem) * dt)[:, None, None, None]
-    rho = r - lag[..., 0] * Xs[:, None, 6:9]
-    P_rho = G_r - lag * cf[..., None] * Zi[:, None, 6:9, :]  # (T, 4, 3, n)
+    lag = to_stage @ (arm_lag_of(problem) * dt)  # (S,)
+    rho = r - lag[:, None] * (to_stage @ Xs[:, 6:9])
+    P_rho = G - lag[:, None, None] * Zs[:, 6:9]  # (S, 3, n)
     P_psi = Zi[:, 5, :]  # (T, n)
-    ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
-    neg_skew = -jnp.stack([jnp.stack([zero, -az, ay], -1), jnp.stack([az, zero, -ax], -1),
-                           jnp.stack([-ay, ax, zero], -1)], axis=-2)  # (T, 3, 3) = −[a]×
-    right = (jnp.einsum("tab,tjbn->tjan", neg_skew, E_f)
-             + jnp.cross(f, a1[:, None, :])[..., None] * P_psi[:, None, None, :])
-    h_pp = jnp.sum(a2[:, None, :] * jnp.cross(rho, f), axis=(1, 2))  # (T,)
-    q = jnp.einsum("tja,tjan->tn", jnp.cross(a1[:, None, :], rho), E_f) + 0.5 * h_pp[:, None] * P_psi
-    M = P_rho.reshape(-1, n).T @ right.reshape(-1, n) + P_psi.T @ q
+    # Force columns (slot s, component b): Σ_c ∂ρ_c ∂f_b (−[a]×)_cb + ∂ψ (a' × ρ)_b, per f_s.
+    M_f = fs * (jnp.einsum("scn,scb->nsb", P_rho, -_skew(a))
+                + jnp.einsum("sn,sb->nsb", Zs[:, 5], jnp.cross(a1, rho))).reshape(n, 3 * S)
+    # ρ–ψ and ψ–ψ parts: Σ_s (∂ρ_sᵀ (f_s × a')) ∂ψ_iᵀ + ½ Σ_i h_i ∂ψ_i ∂ψ_iᵀ, as one (T, n) product.
+    u = to_stage.T @ jnp.einsum("scn,sc->sn", P_rho, jnp.cross(f, a1))
+    h = to_stage.T @ jnp.sum(a2 * jnp.cross(rho, f), axis=-1)
+    M = (u + 0.5 * h[:, None] * P_psi).T @ P_psi
+    M = M.at[:, : 3 * S].add(M_f)
     H = H_gn + M + M.T
 
     mu_f = problem.mu

@@ -195,9 +195,8 @@ def test_closed_form_stage_jacobians_match_autodiff():
         q = p._replace(arm_lag=jnp.asarray(lag))
         lay = sv.layout(q, 16, 6)
         data = sv._stage_data(q)
-        idx, w, c = sv._selection(q, lay)
         z = sv._encode(sv.Guess(q.xd.at[0].set(q.x0), q.uref), q, lay)
-        V = w * jnp.concatenate([z, jnp.zeros(1)])[idx] + c
+        V = sv._stage_variables(z, q, lay)
         Xs = jnp.asarray(np.random.default_rng(0).normal(size=(q.dt.shape[0], 12))) * 0.5
         A, B = sv._stage_jacobians(Xs, V, data, q)
         A2, B2 = jax.vmap(jax.jacfwd(sv._stage_next, argnums=(0, 1)), in_axes=(0, 0, 0, None))(Xs, V, data, q)
