@@ -17,7 +17,8 @@ d. IPOPT (one process; two processes pinned one per core) and SLSQP on the
 e. convergence over perturbed problems of five gaits, objectives against IPOPT;
 f. cost per iteration against the horizon N;
 g. the seeds of Table III (cases A–D) on the trot;
-h. matmul peak GFLOP/s and the fraction the solver achieves.
+h. matmul peak GFLOP/s and the fraction the solver achieves;
+i. the cost of one iteration's parts (trot, one problem at a time, one core).
 
 Every section runs in its own subprocess with a time limit (the XLA CPU
 runtime has been seen to wedge in ``block_until_ready`` on this machine; a
@@ -869,6 +870,79 @@ def sec_cases(sz: Sizes) -> dict:
     return {"parts": {"g": md}, "data": data}
 
 
+PROFILE_BATCH = 64
+PROFILE_REPEATS = 10
+
+
+def sec_profile(sz: Sizes) -> dict:
+    """(i) cost of one iteration's parts (trot), one problem at a time, this process pinned to one core."""
+    del sz
+    import numpy as np
+
+    jax, jnp, _, S = _jax()
+    from jax import lax
+
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    problems, _ = make_problems("trot", PROFILE_BATCH, 2, 4, seed0=1000, label="profile trot")
+    P = stack(problems)
+    options = sized_options(problems)
+
+    def setup(p):
+        lay = S.layout(p, options.max_slots, options.max_footholds)
+        z0 = S._encode(S.Guess(p.xd.at[0].set(p.x0), p.uref), p, lay)
+        return lay, S._initial_state(z0, p, lay)
+
+    lay, st = jax.jit(jax.vmap(setup))(P)
+
+    def per_problem_us(fn):
+        # Each problem runs fn PROFILE_REPEATS times in a scan whose carry perturbs z by a
+        # value XLA cannot fold (so nothing is hoisted out of the loop), and every output
+        # feeds the carry (so nothing is dead code); problems one after another (lax.map).
+        def one(args):
+            state, p, l = args
+
+            def body(c, _):
+                out = fn(state._replace(z=state.z + c), p, l)
+                return 1e-300 * sum(jnp.sum(x.astype(state.z.dtype)) for x in jax.tree_util.tree_leaves(out)), None
+
+            return lax.scan(body, jnp.zeros((), st.z.dtype), None, length=PROFILE_REPEATS)[0]
+
+        f = jax.jit(lambda *a: lax.map(one, a))
+        jax.block_until_ready(f(st, P, lay))
+        times = []
+        for _ in range(7):
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(st, P, lay))
+            times.append(time.perf_counter() - t0)
+        return 1e6 * float(np.median(times)) / PROFILE_BATCH / PROFILE_REPEATS, 1e6 * float(np.min(times)) / PROFILE_BATCH / PROFILE_REPEATS
+
+    def newton_matrix(state, p, l):
+        der = S._derivatives(state.z, state.lam, p, l)
+        return S._factor(der, state.s, state.lam, S._masks(l)[0], gn_lazy=True)[0][0].L
+
+    parts = [
+        ("rollout (9), objective, constraints (one line-search trial)",
+         lambda state, p, l: S._cost_and_constraints(state.z, p, l)),
+        ("derivatives: rollout, A_i, B_i, sensitivities, costates, gradient, Hessian",
+         lambda state, p, l: S._derivatives(state.z, state.lam, p, l)),
+        ("derivatives + Newton matrix + exact Cholesky", newton_matrix),
+        ("whole iteration (`_step`)", lambda state, p, l: S._step(state, p, l, options, options.max_iterations)),
+    ]
+    rows = []
+    for label, fn in parts:
+        log(f"  [profile] {label}")
+        med, best = per_problem_us(fn)
+        rows.append({"part": label, "median_us": med, "best_us": best})
+    md = (f"Trot (N=2, K=4, n = {st.z.shape[-1]} variables, m = {st.s.shape[-1]} inequalities), float64, "
+          f"{PROFILE_BATCH} different problems at their case-D starting point, one after another (`lax.map`), "
+          f"each part run {PROFILE_REPEATS} times per problem; this process pinned to one core. µs per problem "
+          "and call, median and best of 7 runs. Each row is a separately compiled program (XLA fuses "
+          "differently), so rows do not add exactly.\n\n"
+          + table(["part", "median µs", "best µs"], [[r["part"], fmt(r["median_us"]), fmt(r["best_us"])] for r in rows]))
+    return {"parts": {"i": md}, "data": {"rows": rows}}
+
+
 def sec_peak(sz: Sizes) -> dict:
     """(h) matmul peak (float64 and float32)."""
     from benchmarks import _machine
@@ -893,6 +967,7 @@ def _register():
     SECTIONS["horizon"] = (sec_horizon, True)
     SECTIONS["cases"] = (sec_cases, True)
     SECTIONS["peak"] = (sec_peak, True)
+    SECTIONS["profile"] = (sec_profile, True)
 
 
 _register()
@@ -1033,6 +1108,8 @@ def build_report(results: dict, info: dict, quick: bool, sz: Sizes, started: str
     except Exception:  # noqa: BLE001
         out.append(f"```\n{traceback.format_exc()}```\n")
     out.append(failures("peak"))
+    out.append("## (i) Where an iteration spends its time (trot, one core)\n\n")
+    out.append(parts("profile", "i") + failures("profile"))
     out.append("## Section run log\n\n" + table(
         ["section", "ok", "attempts", "wall s"],
         [[n, "yes" if r.get("ok") else "no", r.get("attempts"), f"{r.get('elapsed_s', 0):.0f}"] for n, r in results.items()]))

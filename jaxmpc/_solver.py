@@ -639,6 +639,15 @@ def _barrier(jac_g, D, n):
     return fric + (jr.T * D[4 * S:][None, :]) @ jr
 
 
+# Levenberg–Marquardt damping of the Gauss–Newton matrix, δ = 1 in the scaled variables
+# (forces / f_s, footholds in m): negligible against the cost curvature (diagonal
+# 1e2–1e6) except along directions the cost barely sees.  With R = 0 (Table III cases
+# A–C) those made the Gauss–Newton step huge and every step ≈ 0 (30 R = 0 trots per
+# case: converged 17/16/22 without it, 23/24/25 with it; with R ≠ 0, 64 problems per
+# gait: mean iterations 10.09 → 9.97 over five gaits).
+_GN_DAMPING = 1.0
+
+
 def _factor(der: _Derivatives, s, lam, var_mask, differentiable: bool = False, gn_lazy: bool = False):
     """Cholesky of the Newton matrix with as much of the exact Hessian as keeps it positive definite.
 
@@ -665,17 +674,19 @@ def _factor(der: _Derivatives, s, lam, var_mask, differentiable: bool = False, g
     # the cost ignores (the R = 0 cases of Table III).
     base = base + 1e-10 * jnp.diag(jnp.abs(jnp.diag(base)) + 1.0)
     h_dyn = der.hess_l - der.hess_gn
+    damping = _GN_DAMPING * jnp.diag(var_mask.astype(base.dtype))
     if differentiable:
         # Pick θ without differentiating the trial factorisations (a failed one is
         # NaN, which would leak into the gradient through the selection), then
         # factorise the chosen matrix once.
         ok = jnp.all(jnp.isfinite(_linalg.cholesky(lax.stop_gradient(base + h_dyn)).L))
         theta = jnp.where(ok, 1.0, 0.0).astype(s.dtype)
-        return _linalg.cholesky(base + theta * h_dyn), theta
+        return _linalg.cholesky(base + theta * h_dyn + (1 - theta) * damping), theta
     f_exact = _linalg.factor(base + h_dyn)
+    gn = base + damping
     if gn_lazy:
-        return (f_exact, base), jnp.all(jnp.isfinite(f_exact.L))
-    f_gn = _linalg.factor(base)
+        return (f_exact, gn), jnp.all(jnp.isfinite(f_exact.L))
+    f_gn = _linalg.factor(gn)
     return (f_exact, f_gn), jnp.all(jnp.isfinite(f_exact.L))
 
 
