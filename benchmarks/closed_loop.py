@@ -11,10 +11,9 @@ rollout of up to 10 N s in a random horizontal direction at a random phase
 start in 2–8 s — with ``log="summary"`` (what a sweep keeps), compiled first,
 ``block_until_ready`` after each call, repeated, median and spread reported.
 
-The solver's share: the same batch is run once more with full logs, every
-logged problem is rebuilt with its seed, and the solver is timed (in the same mode) on
-each phase's batch of problems in turn; the sum over phases over the loop's
-time is the share.  IPOPT in the same loop (the peer): the batch-1 rollout's
+The solver's share: the same batch is run once more with the solver capped at
+0 iterations (one evaluation per solve, everything else unchanged); the
+difference, scaled by (iterations + 1) / iterations, is the solver's time.  IPOPT in the same loop (the peer): the batch-1 rollout's
 problems solved by IPOPT (CasADi, tol 1e-6, case-D seed), plus the loop's
 non-solver time, gives IPOPT's robot-s/s on one core in the same run.
 """
@@ -22,6 +21,7 @@ non-solver time, gives IPOPT's robot-s/s on one core in the same run.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import pathlib
 import sys
@@ -37,7 +37,7 @@ if str(ROOT) not in sys.path:
 DURATION = 10.0  # s per rollout
 FULL_BATCHES = (1, 4, 16, 64, 256, 1024)
 QUICK_BATCHES = (1, 4, 16)
-SHARE_MAX_BATCH = 256  # the solver-share replay is skipped above this (it costs another full run)
+SHARE_MAX_BATCH = 256  # the zero-iteration run for the solver share is skipped above this batch
 VMAP_MAX_BATCH = 64  # whole-batch vmap rows, for comparison (slower on the CPU; minutes per call above this)
 TARGET = 200.0  # robot-s/s (issue: 1,000 rollouts of 10 s in under a minute)
 MAX_REPEATS = 5
@@ -77,7 +77,6 @@ def measure_batch(batch: int, share: bool, chunk: int | None = 1) -> dict:
 
     import jaxmpc
     from jaxmpc._closed_loop import _closed_loop_batch_jit, _prepare, _replay_impl
-    from jaxmpc._solver import map_batch, solve
 
     scenario = sweep(batch)
     config = jaxmpc.LoopConfig(duration=DURATION, log="summary")
@@ -105,27 +104,26 @@ def measure_batch(batch: int, share: bool, chunk: int | None = 1) -> dict:
         "max_iterations": int(s.max_iterations.max()),
     }
     if share:
-        full_config = config.__class__(**{**config.__dict__, "log": "full", "log_plans": True})
-        rollout = jax.block_until_ready(_closed_loop_batch_jit(scenario, config=full_config, chunk=chunk_n))
-        replay = jax.jit(jax.vmap(lambda sc, lg: _replay_impl(sc, lg, full_config)))
-        problems, guesses = jax.block_until_ready(replay(scenario, rollout.log))
-        n = int(np.shape(rollout.log.time)[1])
-        if batch == 1:  # the loop of one rollout runs the unbatched solver (LAPACK), so time that
-            solve_b = jax.jit(lambda p, g: solve(p, config.solver, g))
-            pick = lambda tree, k: jax.tree_util.tree_map(lambda a: a[0, k], tree)  # noqa: E731
-        else:
-            solve_b = jax.jit(lambda P, G: map_batch(lambda a: solve(a[0], config.solver, a[1]), (P, G), chunk_n))
-            pick = lambda tree, k: jax.tree_util.tree_map(lambda a: a[:, k], tree)  # noqa: E731
-        items = [(pick(problems, k), pick(guesses, k)) for k in range(n)]
-        jax.block_until_ready(solve_b(*items[0]))  # compile
-        total = 0.0
-        for p, g in items:
-            t, _ = _timed(solve_b, p, g)
-            total += t
-        res["solver_s"] = total
-        res["solver_share"] = total / med
-        if batch == 1:
-            res["_problems"] = [jax.tree_util.tree_map(np.asarray, p) for p, _ in items]
+        # The same loop with the solver capped at 0 iterations: each solve then costs one
+        # loop body (derivatives, Newton matrix, direction, line search) instead of
+        # iterations + 1, and everything else (truth model, problem building, scan) is
+        # unchanged (fallen rollouts still run their frozen steps).  So the solver's time is
+        # (t_loop − t_zero) · (iterations + 1) / iterations, iterations the loop's mean.
+        zero_config = dataclasses.replace(config, solver=dataclasses.replace(config.solver, max_iterations=0))
+        fz = lambda s: _closed_loop_batch_jit(s, config=zero_config, chunk=chunk_n)  # noqa: E731
+        _timed(fz, scenario)  # compile
+        t_zero = float(np.median([_timed(fz, scenario)[0] for _ in range(3 if batch < 256 else 1)]))
+        it = res["iterations_mean"]
+        res["zero_iteration_s"] = t_zero
+        res["solver_s"] = max(med - t_zero, 0.0) * (it + 1) / max(it, 1e-9)
+        res["solver_share"] = res["solver_s"] / med
+        if batch == 1:  # the logged problems, for IPOPT in the same loop
+            full_config = dataclasses.replace(config, log="full", log_plans=True)
+            rollout = jax.block_until_ready(_closed_loop_batch_jit(scenario, config=full_config, chunk=chunk_n))
+            replay = jax.jit(jax.vmap(lambda sc, lg: _replay_impl(sc, lg, full_config)))
+            problems, _ = jax.block_until_ready(replay(scenario, rollout.log))
+            n = int(np.shape(rollout.log.time)[1])
+            res["_problems"] = [jax.tree_util.tree_map(lambda a, k=k: np.asarray(a[0, k]), problems) for k in range(n)]
             res["_running"] = np.asarray(rollout.log.running)[0]
     return res
 
@@ -222,9 +220,10 @@ def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, sta
     one = next(r for r in results if r["batch"] == 1)
     where = f"batch {best['batch']}" + (f" on {best['processes']} processes" if "processes" in best else "")
     lines += ["", f"Best: {best['robot_s_per_s']:.1f} robot-s/s at {where} "
-              f"({best['robot_s_per_s'] / TARGET:.2f}× the target). Solver share: the solver re-run (in the same "
-              "mode) on every phase's batch of logged problems, over the loop's wall time (the rest is the RK4 truth "
-              f"model, problem building and the scan); not measured above batch {SHARE_MAX_BATCH}.", ""]
+              f"({best['robot_s_per_s'] / TARGET:.2f}× the target). Solver share: the same batch run once more with the "
+              "solver capped at 0 iterations (one evaluation per solve; the RK4 truth model, problem building and the "
+              "scan unchanged); the difference in wall time, scaled by (iterations + 1) / iterations, over the loop's "
+              f"wall time. Not measured above batch {SHARE_MAX_BATCH}.", ""]
     if ipopt is not None:
         lines += ["## Peer in the same loop: IPOPT", "",
                   "The batch-1 rollout's problems solved by IPOPT through CasADi (exact Hessian, tol 1e-6, case-D "
