@@ -654,9 +654,9 @@ def _factor(der: _Derivatives, s, lam, var_mask, differentiable: bool = False, g
     ``∇²L = H_gn + H_dyn``: ``H_gn`` (cost and reach curvature) is positive
     semi-definite and scaled like the problem; ``H_dyn`` (costate-weighted
     curvature of the bilinear ``r × f`` dynamics) makes ∇²L indefinite far from
-    a solution.  The matrix used is ``H_gn + θ H_dyn`` with the largest θ of
-    ``_THETAS`` that factorises: θ = 1 (Newton) near a solution, a descent
-    direction without a guessed shift elsewhere.
+    a solution.  The matrix used is ``H_gn + H_dyn`` (Newton) where it
+    factorises, else ``H_gn + δI`` (damped Gauss–Newton, ``_GN_DAMPING``): a
+    descent direction without a guessed shift.
 
     ``differentiable`` selects the plain-JAX factorisation (reverse-mode
     differentiable, for the unrolled mode) over the LAPACK/blocked dispatch.
