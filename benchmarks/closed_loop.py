@@ -13,8 +13,8 @@ start in 2–8 s — with ``log="summary"`` (what a sweep keeps), compiled first
 
 The solver's share: the same batch is run once more with the solver capped at
 0 iterations (one evaluation per solve, everything else unchanged); the
-difference, scaled by (iterations + 1) / iterations, is the solver's time.  IPOPT in the same loop (the peer): the batch-1 rollout's
-problems solved by IPOPT (CasADi, tol 1e-6, case-D seed), plus the loop's
+difference, scaled by (iterations + 1) / iterations, is the solver's time.
+IPOPT in the same loop (the peer): the batch-1 rollout's problems solved by IPOPT (CasADi, tol 1e-6, case-D seed), plus the loop's
 non-solver time, gives IPOPT's robot-s/s on one core in the same run.
 """
 

@@ -1023,11 +1023,7 @@ _build_at_phases = jax.jit(_build_at_phases_impl, static_argnames=("n_phases", "
 _closed_loop_jit = jax.jit(closed_loop, static_argnames=("config",))
 
 
-def _batched(scenario: Scenario, config: LoopConfig, chunk: int) -> Rollout:
-    return closed_loop_batch(scenario, config, chunk)
-
-
-_closed_loop_batch_jit = jax.jit(_batched, static_argnames=("config", "chunk"))
+_closed_loop_batch_jit = jax.jit(closed_loop_batch, static_argnames=("config", "chunk"))
 
 _TIMINGS = ("none", "total", "per_solve")
 

@@ -257,27 +257,7 @@ def _force_scale(problem: Problem):
 
 def _decode(z, problem: Problem, lay: Layout):
     """Free variables → (X, U): the rollout of (9) with every equality eliminated."""
-    S = lay.slot_stage.shape[0]
-    T = problem.dt.shape[0]
-    fz = z[: 3 * S].reshape(S, 3) * _force_scale(problem)
-    holds = z[3 * S:].reshape(-1, 2)
-    F = jnp.zeros((T, 4, 3), z.dtype).at[lay.slot_stage, lay.slot_foot].add(
-        jnp.where(lay.slot_valid[:, None], fz, 0.0))
-    foot_xy = jnp.where((lay.hold_index >= 0)[..., None], holds[jnp.clip(lay.hold_index, 0, None)],
-                        problem.footholds[None, :, :2])
-    foot = jnp.concatenate([foot_xy, jnp.zeros((T, 4, 1), z.dtype)], axis=-1)
-    r_ref = problem.uref.reshape(T, 4, 2, 3)[:, :, 0, :]
-
-    def stage(x, inp):
-        foot_i, f_i, r_ref_i, contact_i, dt_i = inp
-        r = jnp.where(contact_i[:, None], foot_i - x[None, :3], r_ref_i)
-        u = jnp.stack([r, f_i], axis=1).reshape(24)
-        x_next = discrete_dynamics(x, u, dt_i, problem.mass, problem.inertia, problem.gravity,
-                                   arm_lag_of(problem))
-        return x_next, (x_next, u)
-
-    _, (X, U) = lax.scan(stage, problem.x0, (foot, F, r_ref, problem.contact, problem.dt), unroll=_UNROLL)
-    return jnp.concatenate([problem.x0[None], X], axis=0), U
+    return _rollout(_stage_variables(z, problem, lay), problem)
 
 
 def _encode(guess: Guess, problem: Problem, lay: Layout):
@@ -382,6 +362,16 @@ def _stage_data(problem: Problem) -> _StageData:
     return _StageData(dt=problem.dt, active=active, contact=problem.contact,
                       r_ref=problem.uref.reshape(T, 4, 2, 3)[:, :, 0, :], xd=problem.xd[:-1], uref=problem.uref,
                       hips_w=hips_w, node_weight=active.at[0].set(0.0))
+
+
+def _rollout(V, problem: Problem):
+    """The rollout of (9) from ``x̂_0`` given the stage variables ``V`` (T, 20): ``(X (T+1, 12), U (T, 24))``."""
+    def stage(x, inp):
+        x_next = _stage_next(x, inp[0], inp[1], problem)
+        return x_next, (x_next, _stage_input(x, inp[0], inp[1]))
+
+    _, (X, U) = lax.scan(stage, problem.x0, (V, _stage_data(problem)), unroll=_UNROLL)
+    return jnp.concatenate([problem.x0[None], X], axis=0), U
 
 
 def _slot_maps(lay: Layout, T: int, dtype):
@@ -497,12 +487,7 @@ def _derivatives(z, lam, problem, lay) -> _Derivatives:
     valid = lay.slot_valid.astype(dtype)
     V = _stage_variables(z, problem, lay)
 
-    def forward(x, inp):
-        x_next = _stage_next(x, inp[0], inp[1], problem)
-        return x_next, x_next
-
-    _, X = lax.scan(forward, problem.x0, (V, data), unroll=_UNROLL)
-    X = jnp.concatenate([problem.x0[None], X], axis=0)
+    X, U = _rollout(V, problem)
     Xs = X[:-1]
     A, B = _stage_jacobians(Xs, V, data, problem)
     # B_i's force columns at the slots (S, 12, 3) and foothold columns (S, 12, 2), per newton and metre.
@@ -519,7 +504,7 @@ def _derivatives(z, lam, problem, lay) -> _Derivatives:
     Z = jnp.concatenate([Zi, Z_T[None]], axis=0)
 
     # Per-slot quantities in the paper's variables.
-    U = jax.vmap(_stage_input)(Xs, V, data).reshape(T, 4, 2, 3)
+    U = U.reshape(T, 4, 2, 3)
     at_slot = lambda a: jnp.einsum("st,sj,tj...->s...", to_stage, to_foot, a)  # noqa: E731
     r, f = at_slot(U[:, :, 0]), at_slot(U[:, :, 1])  # (S, 3)
     uref = at_slot(problem.uref.reshape(T, 4, 2, 3))
