@@ -919,7 +919,7 @@ def sec_profile(sz: Sizes) -> dict:
 
     def newton_matrix(state, p, l):
         der = S._derivatives(state.z, state.lam, p, l)
-        return S._factor(der, state.s, state.lam, S._masks(l)[0], gn_lazy=True)[0][0].L
+        return S._factor(der, state.s, state.lam, S._masks(l)[0], S._proximal_weights(p, l), gn_lazy=True)[0][0].L
 
     parts = [
         ("rollout (9), objective, constraints (one line-search trial)",

@@ -631,16 +631,43 @@ def _barrier(jac_g, D, n):
 # case: converged 17/16/22 without it, 23/24/25 with it; with R ≠ 0, 64 problems per
 # gait: mean iterations 10.09 → 9.97 over five gaits).
 _GN_DAMPING = 1.0
+# Proximal weight of the exact-Hessian matrix where the input regularisation R of (11)
+# is zero (Table III cases A–C): there the cost is flat along internal forces (a
+# stance pair's push along the line between its feet moves no state) and the
+# optimum is a manifold, not a point.  ``δ (δ / (δ + c_R))²`` per variable, with c_R
+# R's own curvature (scaled variables): δ where R = 0; with Table I's R (case D)
+# c_R ≥ 13 (vertical forces), so at most 5e-4 δ, far below the cost curvature.
+_PROX = 0.3
 
 
-def _factor(der: _Derivatives, s, lam, var_mask, differentiable: bool = False, gn_lazy: bool = False):
+def _proximal_weights(problem: Problem, lay: Layout):
+    """Diagonal proximal weights (n,) of the exact-Hessian matrix, in the scaled variables.
+
+    A variable whose R weight gives it curvature c_R ≫ δ gets ≈ 0; one with R = 0
+    gets δ = ``_PROX``: a proximal-point (Levenberg–Marquardt) term that picks a
+    point of a flat optimal set without moving the optimum.
+    """
+    T = problem.dt.shape[0]
+    dtype = problem.x0.dtype
+    to_stage, to_foot, to_hold = _slot_maps(lay, T, dtype)
+    act = to_stage @ (problem.dt > 0).astype(dtype)
+    Rm = to_foot @ problem.R.reshape(4, 6)  # (S, 6): weights of r_j, f_j
+    fs = _force_scale(problem)
+    c_r = jnp.concatenate([(2 * fs**2 * act[:, None] * Rm[:, 3:]).reshape(-1),
+                           (to_hold.T @ (2 * act[:, None] * Rm[:, :2])).reshape(-1)])
+    var_mask, _ = _masks(lay)
+    return jnp.where(var_mask, _PROX * (_PROX / (_PROX + c_r)) ** 2, 0.0)
+
+
+def _factor(der: _Derivatives, s, lam, var_mask, prox, differentiable: bool = False, gn_lazy: bool = False):
     """Cholesky of the Newton matrix with as much of the exact Hessian as keeps it positive definite.
 
     ``∇²L = H_gn + H_dyn``: ``H_gn`` (cost and reach curvature) is positive
     semi-definite and scaled like the problem; ``H_dyn`` (costate-weighted
     curvature of the bilinear ``r × f`` dynamics) makes ∇²L indefinite far from
-    a solution.  The matrix used is ``H_gn + H_dyn`` (Newton) where it
-    factorises, else ``H_gn + δI`` (damped Gauss–Newton, ``_GN_DAMPING``): a
+    a solution.  The matrix used is ``H_gn + H_dyn + P`` (Newton, with the
+    proximal weights ``P`` of :func:`_proximal_weights`, zero unless R is) where
+    it factorises, else ``H_gn + δI`` (damped Gauss–Newton, ``_GN_DAMPING``): a
     descent direction without a guessed shift.
 
     ``differentiable`` selects the plain-JAX factorisation (reverse-mode
@@ -660,14 +687,15 @@ def _factor(der: _Derivatives, s, lam, var_mask, differentiable: bool = False, g
     base = base + 1e-10 * jnp.diag(jnp.abs(jnp.diag(base)) + 1.0)
     h_dyn = der.hess_l - der.hess_gn
     damping = _GN_DAMPING * jnp.diag(var_mask.astype(base.dtype))
+    prox = jnp.diag(prox)
     if differentiable:
         # Pick θ without differentiating the trial factorisations (a failed one is
         # NaN, which would leak into the gradient through the selection), then
         # factorise the chosen matrix once.
-        ok = jnp.all(jnp.isfinite(_linalg.cholesky(lax.stop_gradient(base + h_dyn)).L))
+        ok = jnp.all(jnp.isfinite(_linalg.cholesky(lax.stop_gradient(base + h_dyn + prox)).L))
         theta = jnp.where(ok, 1.0, 0.0).astype(s.dtype)
-        return _linalg.cholesky(base + theta * h_dyn + (1 - theta) * damping), theta
-    f_exact = _linalg.factor(base + h_dyn)
+        return _linalg.cholesky(base + theta * (h_dyn + prox) + (1 - theta) * damping), theta
+    f_exact = _linalg.factor(base + h_dyn + prox)
     gn = base + damping
     if gn_lazy:
         return (f_exact, gn), jnp.all(jnp.isfinite(f_exact.L))
@@ -696,6 +724,9 @@ def _masks(lay: Layout):
 
 
 _LINE_SEARCH_STEPS = 6
+# An exact-Hessian step cut this many times by the line search is replaced by the
+# Gauss–Newton one (when that one's accepted step is longer).
+_EXACT_MAX_BACKTRACK = 3
 # Below this primal infeasibility (scaled units) steps must decrease the barrier objective.
 _THETA_MIN = 1e-4
 
@@ -728,6 +759,8 @@ def _step(state: _State, problem: Problem, lay: Layout, options: SolverOptions, 
     converged = (viol <= tol_v) & (stat <= tol_s) & (mu <= tol_c)
 
     r_p = der.g + s
+    prox = _proximal_weights(problem, lay)
+
     def direction(L, solve_linear):
         def newton(r_c):
             rhs = -der.grad_l - der.jac_g.T @ ((lam * r_p - r_c) / s)
@@ -749,62 +782,76 @@ def _step(state: _State, problem: Problem, lay: Layout, options: SolverOptions, 
         ap, ad = jnp.minimum(tau * _max_step(s, ds), 1.0), jnp.minimum(tau * _max_step(lam, dl), 1.0)
         return dz, ds, dl, ap, ad, mu_t
 
-    if options.unrolled:
-        L, exact = _factor(der, s, lam, var_mask, differentiable=True)
-        dz, ds, dl, ap, ad, mu_t = direction(L, _linalg.cho_solve)
-    else:
-        (f_exact, gn_matrix), exact_ok = _factor(der, s, lam, var_mask, gn_lazy=True)
-        d_exact = direction(f_exact, _linalg.solve)
-
-        # The exact-Hessian direction can be positive definite only thanks to the barrier
-        # term and then runs straight into the bounds (step ≈ 0): take Gauss–Newton when
-        # its step is longer.  Needed only when the exact step is short (a real branch
-        # when solved one at a time; both sides run under vmap).
-        def with_gauss_newton(_):
-            d_gn = direction(_linalg.factor(gn_matrix), _linalg.solve)
-            use = exact_ok & (d_exact[3] >= d_gn[3])
-            return jax.tree_util.tree_map(lambda a, b: jnp.where(use, a, b), d_exact, d_gn), use
-
-        (dz, ds, dl, ap, ad, mu_t), exact = lax.cond(exact_ok & (d_exact[3] >= 0.5), lambda _: (d_exact, exact_ok),
-                                                     with_gauss_newton, None)
-    lam_new = jnp.where(con_mask, lam + ad * dl, 0.0)
     # Step acceptance (a one-point filter, after IPOPT's): with θ = ‖g + s‖₁ the primal
     # infeasibility and ψ = f − μ Σ log s the barrier objective, accept the longest of
     # the candidate steps that reduces θ, or — once nearly feasible — passes an Armijo
     # test on ψ.  An ℓ1 merit with its penalty above the (large) reach multipliers
     # rejected good Newton steps near active reach constraints (Maratos effect).
-    def measures(zz, ss):
-        cost, gg = _cost_and_constraints(zz, problem, lay)
-        theta = jnp.sum(jnp.where(con_mask, jnp.abs(gg + ss), 0.0))
-        psi = cost - mu_t * jnp.sum(jnp.where(con_mask, jnp.log(jnp.where(con_mask, ss, 1.0)), 0.0))
-        return theta, psi
-
-    alphas = ap * 0.5 ** jnp.arange(_LINE_SEARCH_STEPS, dtype=z.dtype)
     theta0 = jnp.sum(jnp.where(con_mask, jnp.abs(r_p), 0.0))
-    psi0 = der.f - mu_t * jnp.sum(jnp.where(con_mask, jnp.log(jnp.where(con_mask, s, 1.0)), 0.0))
-    slope = (der.grad_l - der.jac_g.T @ lam) @ dz - mu_t * jnp.sum(jnp.where(con_mask, ds / s, 0.0))
     feasible = theta0 <= _THETA_MIN
 
-    def acceptable(a):
-        theta_a, psi_a = measures(z + a * dz, jnp.where(con_mask, s + a * ds, 1.0))
-        # Round-off slack (IPOPT does the same): at a solution the predicted decrease is below the
-        # round-off of ψ, and an exact test would cut good Newton steps there.
-        armijo = psi_a <= psi0 + 1e-4 * a * jnp.minimum(slope, 0.0) + 10 * jnp.finfo(psi0.dtype).eps * jnp.abs(psi0)
-        lenient = (theta_a <= (1 - 1e-5) * theta0) | (psi_a <= psi0 - 1e-5 * theta0)
-        return jnp.where(feasible & (slope < 0), armijo, lenient | armijo) & jnp.isfinite(psi_a)
+    def log_slacks(ss):
+        return jnp.sum(jnp.where(con_mask, jnp.log(jnp.where(con_mask, ss, 1.0)), 0.0))
 
-    if options.unrolled:  # reverse-differentiated: all candidates at once
-        ok = jax.vmap(acceptable)(alphas)
-        ap = jnp.where(jnp.any(ok), alphas[jnp.argmax(ok)], alphas[-1])
-    else:  # backtrack one candidate at a time (usually the first is taken)
+    def acceptance(d):
+        dz, ds, _, ap, _, mu_t = d
+        psi0 = der.f - mu_t * log_slacks(s)
+        slope = (der.grad_l - der.jac_g.T @ lam) @ dz - mu_t * jnp.sum(jnp.where(con_mask, ds / s, 0.0))
+
+        def acceptable(a):
+            cost, gg = _cost_and_constraints(z + a * dz, problem, lay)
+            ss = jnp.where(con_mask, s + a * ds, 1.0)
+            theta_a = jnp.sum(jnp.where(con_mask, jnp.abs(gg + ss), 0.0))
+            psi_a = cost - mu_t * log_slacks(ss)
+            # Round-off slack (IPOPT does the same): at a solution the predicted decrease is below
+            # the round-off of ψ, and an exact test would cut good Newton steps there.
+            armijo = psi_a <= psi0 + 1e-4 * a * jnp.minimum(slope, 0.0) + 10 * jnp.finfo(psi0.dtype).eps * jnp.abs(psi0)
+            lenient = (theta_a <= (1 - 1e-5) * theta0) | (psi_a <= psi0 - 1e-5 * theta0)
+            return jnp.where(feasible & (slope < 0), armijo, lenient | armijo) & jnp.isfinite(psi_a)
+
+        return acceptable, ap * 0.5 ** jnp.arange(_LINE_SEARCH_STEPS, dtype=z.dtype)
+
+    def line_search(d, usable=True):
+        """Index of the first acceptable candidate step (the last one if none is)."""
+        acceptable, alphas = acceptance(d)
+
         def untried(c):
-            return ~c[1] & (c[0] < _LINE_SEARCH_STEPS - 1)
+            return usable & ~c[1] & (c[0] < _LINE_SEARCH_STEPS - 1)
 
         def next_candidate(c):
             return c[0] + 1, acceptable(alphas[c[0] + 1])
 
         k_ls, _ = lax.while_loop(untried, next_candidate, (jnp.zeros((), jnp.int32), acceptable(alphas[0])))
-        ap = alphas[k_ls]
+        return k_ls
+
+    if options.unrolled:  # reverse-differentiated: all candidates at once
+        L, exact = _factor(der, s, lam, var_mask, prox, differentiable=True)
+        d = direction(L, _linalg.cho_solve)
+        acceptable, alphas = acceptance(d)
+        ok = jax.vmap(acceptable)(alphas)
+        k_ls = jnp.where(jnp.any(ok), jnp.argmax(ok), _LINE_SEARCH_STEPS - 1)
+    else:
+        (f_exact, gn_matrix), exact_ok = _factor(der, s, lam, var_mask, prox, gn_lazy=True)
+        d_exact = direction(f_exact, _linalg.solve)
+        k_exact = line_search(d_exact, exact_ok)
+
+        # The exact-Hessian matrix can be positive definite only thanks to the barrier
+        # term; its direction then runs into the bounds (fraction-to-boundary step ≈ 0)
+        # or is cut by the line search.  Then take the damped Gauss–Newton direction
+        # where its accepted step is longer.  Needed only then (a real branch when
+        # solved one at a time; both sides run under vmap).
+        def with_gauss_newton(_):
+            d_gn = direction(_linalg.factor(gn_matrix), _linalg.solve)
+            k_gn = line_search(d_gn)
+            use = exact_ok & (d_exact[3] * 0.5 ** k_exact >= d_gn[3] * 0.5 ** k_gn)
+            pick = lambda a, b: jnp.where(use, a, b)  # noqa: E731
+            return jax.tree_util.tree_map(pick, d_exact, d_gn), pick(k_exact, k_gn), use
+
+        good = exact_ok & (d_exact[3] >= 0.5) & (k_exact < _EXACT_MAX_BACKTRACK)
+        d, k_ls, exact = lax.cond(good, lambda _: (d_exact, k_exact, exact_ok), with_gauss_newton, None)
+    dz, ds, dl, ap, ad, mu_t = d
+    ap = ap * 0.5 ** k_ls.astype(z.dtype)
+    lam_new = jnp.where(con_mask, lam + ad * dl, 0.0)
     z_new = z + ap * dz
     s_new = jnp.where(con_mask, s + ap * ds, 1.0)
     finite = jnp.all(jnp.isfinite(z_new)) & jnp.all(jnp.isfinite(s_new)) & jnp.all(jnp.isfinite(lam_new))
@@ -867,7 +914,9 @@ def _bwd(options, res, cot):
     z, s, lam = state.z, state.s, state.lam
     var_mask, _ = _masks(lay)
     der = _derivatives(z, lam, problem, lay)
-    (f_exact, _), _ = _factor(der, s, lam, var_mask)
+    # The KKT matrix itself: the proximal term only steers iterates (an R = 0 problem
+    # has no unique solution to differentiate).
+    (f_exact, _), _ = _factor(der, s, lam, var_mask, jnp.zeros_like(z))
     w = _linalg.solve(f_exact, jnp.where(var_mask, cot.z, 0.0))
     D = lam / s
     jac_g = der.jac_g
