@@ -736,7 +736,8 @@ def _max_step(v, dv):
     return jnp.minimum(1.0, jnp.min(ratio))
 
 
-def _step(state: _State, problem: Problem, lay: Layout, options: SolverOptions, max_iter: int) -> _State:
+def _step(state: _State, problem: Problem, lay: Layout, options: SolverOptions, max_iter: int,
+          prox=None) -> _State:
     z, s, lam = state.z, state.s, state.lam
     var_mask, con_mask = _masks(lay)
     der = _derivatives(z, lam, problem, lay)
@@ -759,7 +760,8 @@ def _step(state: _State, problem: Problem, lay: Layout, options: SolverOptions, 
     converged = (viol <= tol_v) & (stat <= tol_s) & (mu <= tol_c)
 
     r_p = der.g + s
-    prox = _proximal_weights(problem, lay)
+    if prox is None:  # constant over the iterations: _run computes it once
+        prox = _proximal_weights(problem, lay)
 
     def direction(L, solve_linear):
         def newton(r_c):
@@ -886,15 +888,16 @@ def _initial_state(z0, problem, lay):
 def _run(z0, problem, lay, options: SolverOptions) -> _State:
     state = _initial_state(z0, problem, lay)
     max_iter = options.max_iterations
+    prox = _proximal_weights(problem, lay)
     if options.unrolled:
         # lax.cond, not a masked update, skips finished iterations: their
         # (unused) derivatives may be non-finite and would poison the gradient.
         def body(st, _):
-            return lax.cond(st.done, lambda x: x, lambda x: _step(x, problem, lay, options, max_iter), st), None
+            return lax.cond(st.done, lambda x: x, lambda x: _step(x, problem, lay, options, max_iter, prox), st), None
 
         state, _ = lax.scan(body, state, None, length=max_iter + 1)
         return state
-    return lax.while_loop(lambda st: ~st.done, lambda st: _step(st, problem, lay, options, max_iter), state)
+    return lax.while_loop(lambda st: ~st.done, lambda st: _step(st, problem, lay, options, max_iter, prox), state)
 
 
 def _solve_implicit(options, z0, problem, lay):
