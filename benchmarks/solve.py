@@ -927,7 +927,8 @@ def sec_profile(sz: Sizes) -> dict:
         ("derivatives: rollout, A_i, B_i, sensitivities, costates, gradient, Hessian",
          lambda state, p, l: S._derivatives(state.z, state.lam, p, l)),
         ("derivatives + Newton matrix + exact Cholesky", newton_matrix),
-        ("whole iteration (`_step`)", lambda state, p, l: S._step(state, p, l, options, options.max_iterations)),
+        ("whole iteration (`_step`)", lambda state, p, l: S._step(state, p, l, options, options.max_iterations,
+                                                              S._proximal_weights(p, l))),
     ]
     rows = []
     for label, fn in parts:

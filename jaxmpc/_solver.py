@@ -737,7 +737,8 @@ def _max_step(v, dv):
 
 
 def _step(state: _State, problem: Problem, lay: Layout, options: SolverOptions, max_iter: int,
-          prox=None) -> _State:
+          prox) -> _State:
+    """One interior-point iteration; ``prox`` is :func:`_proximal_weights` (constant, computed once by ``_run``)."""
     z, s, lam = state.z, state.s, state.lam
     var_mask, con_mask = _masks(lay)
     der = _derivatives(z, lam, problem, lay)
@@ -760,8 +761,6 @@ def _step(state: _State, problem: Problem, lay: Layout, options: SolverOptions, 
     converged = (viol <= tol_v) & (stat <= tol_s) & (mu <= tol_c)
 
     r_p = der.g + s
-    if prox is None:  # constant over the iterations: _run computes it once
-        prox = _proximal_weights(problem, lay)
 
     def direction(L, solve_linear):
         def newton(r_c):
