@@ -113,6 +113,8 @@ def _add_run(sub) -> None:
                    help="impulse (N s) at the first phase start at or after time T (s); repeatable")
     p.add_argument("--lever-arm", choices=("paper", "midpoint"), default="paper",
                    help="lever arms of the MPC model: eq. (9) as printed, or the midpoint arm of SPEC §3")
+    p.add_argument("--angular-rate", choices=("euler", "body"), default="euler",
+                   help="what the MPC's ω is measured as: Euler-angle rates (Θ̇ = ω, eqs. 7-8) or the body rate")
     p.add_argument("--out", default="out", help="output folder")
     p.add_argument("--no-gif", action="store_true", help="skip the animation")
 
@@ -148,7 +150,8 @@ def _cmd_run(args) -> int:
     scenario = standing_start(gait, args.speed, yaw_rate=args.yaw_rate,
                               pushes=make_pushes([t for t, _ in pushes], [j for _, j in pushes]) if pushes else None)
     scenario = scenario._replace(model=dataclasses.replace(scenario.model, arm_lag=_ARM_LAG[args.lever_arm]))
-    config = LoopConfig(n_phases=gait.n_phases, divisions=4, duration=args.duration)
+    config = LoopConfig(n_phases=gait.n_phases, divisions=4, duration=args.duration,
+                        angular_rate=args.angular_rate)
     print(f"jaxmpc run: {gait.name} at {args.speed} m/s, yaw rate {args.yaw_rate} rad/s, {args.duration} s, "
           f"{args.lever_arm} lever arm (compiling, then simulating) ...", flush=True)
     rollout = simulate(scenario, config, timing="per_solve")

@@ -57,7 +57,7 @@ from jaxmpc._gaits import MAX_PHASES, Gait, GaitTable, gait_table, get_gait, hor
 from jaxmpc._params import Params, Weights, hip_offsets
 from jaxmpc._problem import Problem, build_problem_traced, seed_guess
 from jaxmpc._rotations import rot_to_euler
-from jaxmpc._simulator import TruthState, apply_push, measure, simulate_division, truth_state
+from jaxmpc._simulator import ANGULAR_RATES, TruthState, apply_push, measure, simulate_division, truth_state
 from jaxmpc._solver import Guess, SolverOptions, Status, batch_chunk, map_batch, required_sizes, solve
 
 __all__ = [
@@ -132,6 +132,10 @@ class LoopConfig:
             (diffrax's ``SaveAt(fn=…)``).  Must be hashable (a module-level
             function).
         settle_time: speed errors are averaged from this time on, s.
+        angular_rate: what the MPC's ``ω`` is measured as: ``"euler"`` (the
+            Euler-angle rates ``Θ̇``, consistent with the model's ``Θ̇ = ω``
+            of eqs. 7–8) or ``"body"`` (the body rate, SPEC §3's wording);
+            see :func:`~jaxmpc.measure`.
     """
 
     n_phases: int = 2
@@ -147,6 +151,7 @@ class LoopConfig:
     log_plans: bool = True
     save_fn: Callable | None = None
     settle_time: float = 1.0
+    angular_rate: str = "euler"
 
     def __post_init__(self):
         for name in ("n_phases", "divisions"):
@@ -166,6 +171,8 @@ class LoopConfig:
         if not isinstance(self.settle_time, (int, float, np.floating, np.integer)) or \
                 not math.isfinite(self.settle_time) or self.settle_time < 0:
             raise ValueError(f"LoopConfig.settle_time must be non-negative, got {self.settle_time!r}")
+        if self.angular_rate not in ANGULAR_RATES:
+            raise ValueError(f"LoopConfig.angular_rate must be one of {ANGULAR_RATES}, got {self.angular_rate!r}")
         if self.seed not in SEEDS:
             raise ValueError(f"LoopConfig.seed must be one of {SEEDS}, got {self.seed!r}")
         if self.log not in _LOGS:
@@ -668,7 +675,7 @@ def _before_solve(carry: _Carry, scenario: Scenario, config: LoopConfig) -> _Pre
     # benign nominal problem instead (its result is unused): a fallen state
     # would make the solver iterate to its cap, and under vmap every member
     # waits for the slowest.
-    measured = measure(state, carry.yaw_prev)
+    measured = measure(state, carry.yaw_prev, config.angular_rate)
     x_solve, feet_solve = _idle_inputs(measured, t, carry.yaw_d, scenario)
     x_solve = jnp.where(running, measured, x_solve)
     feet_solve = jnp.where(running, carry.footholds, feet_solve)

@@ -6,7 +6,7 @@ here, and returns the measured numbers as a dictionary.
 
 | experiment | paper item | what is run |
 | --- | --- | --- |
-| ``gaits`` | Fig. 5 and the gait claims | every library gait at 1 m/s (stand at 0), trot, bound and rotary gallop at 2 m/s, 20 s, paper and midpoint lever arm (SPEC §3) |
+| ``gaits`` | Fig. 5 and the gait claims | every library gait at 1 m/s (stand at 0), trot, bound and rotary gallop at 2 m/s, 20 s, paper and midpoint lever arm (SPEC §3), and ω measured as body rate |
 | ``cases`` | Table III, Figs. 6–7 | seeds A–D (A–C with R = 0), trot, bound, rotary gallop at 1 m/s; every solve seeded, none warm-started; each solve timed alone |
 | ``push`` | Figs. 8–9 | trot at 0, 0.5, 1.0 m/s, ``J = (−23.1, 8.25, 0)`` N s at either phase start |
 | ``ramp`` | Fig. 10 | trot from rest, command ramped to 1 m/s over 10 s |
@@ -48,6 +48,9 @@ __all__ = ["EXPERIMENTS", "reproduce"]
 EXPERIMENTS = ("gaits", "cases", "push", "ramp", "turn")
 
 ARM_LAG = {"paper": 0.0, "midpoint": 0.5}
+#: Gait-run variants: (lever arm, what the MPC's ω is measured as).  "body" is
+#: SPEC §3's body-rate wording, run beside the default to show why it is not.
+VARIANTS = {"paper": ("paper", "euler"), "midpoint": ("midpoint", "euler"), "body": ("paper", "body")}
 PAPER_PUSH = (-23.1, 8.25, 0.0)  # N s, Sec. IV-C
 RECOVERY_SPEED = 0.1  # m/s: "speed error back under 0.1 m/s" (issue), within RECOVERY_TIME
 RECOVERY_TIME = 2.0  # s
@@ -169,19 +172,23 @@ def _exp_gaits(sizes: Sizes, out: str, log: Callable) -> dict:
     results: dict[str, Any] = {}
     members: dict[tuple, Rollout] = {}
     for n_ph in sorted({_n_phases(g) for g, _ in runs}):
-        keys = [(g, v, arm) for g, v in runs if _n_phases(g) == n_ph for arm in ARM_LAG]
-        scenarios = [_with_arm(standing_start(g, v), ARM_LAG[arm]) for g, v, arm in keys]
-        config = LoopConfig(n_phases=n_ph, duration=sizes.gaits, log_plans=False)
-        start = time.perf_counter()
-        rollouts = _batch(scenarios, config)
-        log(f"gaits: {len(keys)} rollouts with N={n_ph} in one batch, {time.perf_counter() - start:.1f} s")
-        members.update(zip(keys, rollouts))
+        for rate in sorted({rate for _, rate in VARIANTS.values()}):
+            keys = [(g, v, name) for g, v in runs if _n_phases(g) == n_ph
+                    for name, (_, r) in VARIANTS.items() if r == rate]
+            scenarios = [_with_arm(standing_start(g, v), ARM_LAG[VARIANTS[name][0]]) for g, v, name in keys]
+            config = LoopConfig(n_phases=n_ph, duration=sizes.gaits, log_plans=False, angular_rate=rate)
+            start = time.perf_counter()
+            rollouts = _batch(scenarios, config)
+            log(f"gaits: {len(keys)} rollouts with N={n_ph}, ω measured as {rate} rates, in one batch, "
+                f"{time.perf_counter() - start:.1f} s")
+            members.update(zip(keys, rollouts))
     for (g, v, arm), r in members.items():
         s = summary(r)
         series = division_series(r)
         settled = series["t"] >= 1.0
         results[f"{g}@{v:g}/{arm}"] = {
-            "gait": g, "speed": v, "arm": arm, "duration": sizes.gaits, "fallen": bool(s["fallen"]),
+            "gait": g, "speed": v, "arm": VARIANTS[arm][0], "angular_rate": VARIANTS[arm][1],
+            "variant": arm, "duration": sizes.gaits, "fallen": bool(s["fallen"]),
             "fall_time": float(s["fall_time"]), "mean_speed_error": float(s["mean_speed_error"]),
             "max_abs_roll": float(s["max_abs_roll"]), "max_abs_pitch": float(s["max_abs_pitch"]),
             "mean_pitch": float(np.mean(series["pitch"][settled])) if np.any(settled) else math.nan,
@@ -250,23 +257,30 @@ def _exp_push(sizes: Sizes, out: str, log: Callable) -> dict:
     return {"runs": results, "figures": ["fig8_push_footsteps.png", "fig9_push_states.png"]}
 
 
-def _exp_ramp(sizes: Sizes, out: str, log: Callable) -> dict:
-    commands = ramp_commands([0.0, sizes.ramp_end], [0.0, 1.0])
-    scenario = standing_start("trot", 0.0, commands=commands)
-    r = jax.tree_util.tree_map(np.asarray, simulate(scenario, LoopConfig(duration=sizes.ramp)))
+def _ramp_measures(r: Rollout, sizes: Sizes) -> dict:
     s = summary(r)
     series = division_series(r)
     late = series["t"] >= sizes.ramp - 2.0
     settled = series["t"] >= 1.0
-    result = {
+    return {
         "fallen": bool(s["fallen"]), "mean_speed_error": float(np.mean(np.abs(series["speed_error"][settled]))),
         "final_speed": float(np.mean(series["speed"][late])),
         "steady_pitch_deg": float(np.degrees(np.mean(series["pitch"][late]))),
         "peak_roll_deg": float(np.degrees(np.max(np.abs(series["roll"])))),
+        "steady_peak_roll_deg": float(np.degrees(np.max(np.abs(series["roll"][late])))),
     }
+
+
+def _exp_ramp(sizes: Sizes, out: str, log: Callable) -> dict:
+    commands = ramp_commands([0.0, sizes.ramp_end], [0.0, 1.0])
+    scenario = standing_start("trot", 0.0, commands=commands)
+    paper, midpoint = _batch([scenario, _with_arm(scenario, ARM_LAG["midpoint"])],
+                             LoopConfig(duration=sizes.ramp))
+    result = _ramp_measures(paper, sizes)
+    result["midpoint"] = _ramp_measures(midpoint, sizes)
     log(f"ramp: steady pitch {result['steady_pitch_deg']:.1f} deg, peak roll {result['peak_roll_deg']:.2f} deg")
-    _plot_series(series, ("speed", "desired_speed"), ("pitch", "roll"), os.path.join(out, "fig10_ramp.png"),
-                 title="trot, command ramped 0 → 1 m/s")
+    _plot_series(division_series(paper), ("speed", "desired_speed"), ("pitch", "roll"),
+                 os.path.join(out, "fig10_ramp.png"), title="trot, command ramped 0 → 1 m/s")
     return {"run": result, "figures": ["fig10_ramp.png"]}
 
 
@@ -402,10 +416,10 @@ def _report_gaits(res) -> list[str]:
             f"{_fmt(a['max_abs_roll'], 2)} / {_fmt(a['max_abs_pitch'], 2)} | {_fmt(a['mean_pitch'], 2)} | "
             f"{_outcome(b)} | {_fmt(b['mean_speed_error'])} | {_fmt(b['max_abs_roll'], 2)} / "
             f"{_fmt(b['max_abs_pitch'], 2)} | {_fmt(b['mean_pitch'], 2)} |")
-    held_paper = [k for k, r in runs.items() if r["arm"] == "paper" and not r["fallen"]]
-    held_mid = [k for k, r in runs.items() if r["arm"] == "midpoint" and not r["fallen"]]
-    lines += ["", f"Without a fall: {len(held_paper)} of {len(runs) // 2} runs with the paper's arm, "
-              f"{len(held_mid)} of {len(runs) // 2} with the midpoint arm.", "",
+    n_runs = len(_gait_runs())
+    held = {name: sum(not runs[f"{g}@{v:g}/{name}"]["fallen"] for g, v in _gait_runs()) for name in VARIANTS}
+    lines += ["", f"Without a fall: {held['paper']} of {n_runs} runs with the paper's arm, "
+              f"{held['midpoint']} of {n_runs} with the midpoint arm.", "",
               "What differs and why. Eq. (9) holds each lever arm r fixed over a division while the true "
               "foot is world-fixed, so the true arm shrinks by about v·Δt/2 and every stance adds a nose-down "
               "pitch rate (SPEC §3; `tests/test_model.py` measures 0.22 rad/s per K = 4 trot division at "
@@ -414,6 +428,21 @@ def _report_gaits(res) -> list[str]:
               "(`Params(arm_lag=0.5)`) removes most of it; the paper's form stays the library default. "
               "`stand` has every foot down all the time, so it cannot walk at 1 m/s: its 1 m/s row shows "
               "what happens when asked to.", "",
+              "### What the MPC's ω is measured as", "",
+              "The control model's kinematics are Θ̇ = ω (eqs. 7–8), so the library measures its ω as the "
+              "Euler-angle rates Θ̇ of the truth state (`LoopConfig(angular_rate=\"euler\")`, the default; "
+              "both columns above). SPEC §3 words it as the body rate ᴮω; the two agree at zero roll and "
+              "pitch. At the pitch the paper's arm gives a pronk or a 2 m/s trot (0.2–0.6 rad), the body "
+              "rate's yaw component enters the model as roll rate, and the loop's roll mode grows from "
+              "round-off (about 8× per second in the pronk). The same runs with the body rate "
+              "(`angular_rate=\"body\"`, paper arm):", "",
+              "| gait | speed (m/s) | body rate | speed error | max roll / pitch (rad) | mean pitch (rad) |",
+              "| --- | --- | --- | --- | --- | --- |"]
+    for g, v in _gait_runs():
+        c = runs[f"{g}@{v:g}/body"]
+        lines.append(f"| {g} | {v:g} | {_outcome(c)} | {_fmt(c['mean_speed_error'])} | "
+                     f"{_fmt(c['max_abs_roll'], 2)} / {_fmt(c['max_abs_pitch'], 2)} | {_fmt(c['mean_pitch'], 2)} |")
+    lines += ["", f"Without a fall: {held['body']} of {n_runs} runs with the body rate.", "",
               "![footfalls](fig5_footfalls.png)", "", "![footfalls, all gaits](fig5_footfalls_all.png)", ""]
     return lines
 
@@ -462,16 +491,28 @@ def _report_push(res) -> list[str]:
 
 def _report_ramp(res) -> list[str]:
     r = res["run"]
+    m = r.get("midpoint")
+    mid = (lambda key, fmt: f" {format(m[key], fmt)} |") if m else (lambda key, fmt: "")
+    head = " midpoint arm |" if m else ""
     return ["## Acceleration to 1 m/s (Fig. 10)", "",
             "Paper: the trot tracks a ramp to 1 m/s; pitch settles near 5° nose-down, roll within about 1°.", "",
-            "| measure | paper | measured |", "| --- | --- | --- |",
-            f"| fell | no | {_fmt(r['fallen'])} |",
-            f"| mean abs speed error after 1 s (m/s) | — | {r['mean_speed_error']:.4f} |",
-            f"| speed over the last 2 s (m/s) | 1 | {r['final_speed']:.3f} |",
-            f"| steady pitch (deg, + nose-down) | ≈ 5 | {r['steady_pitch_deg']:.1f} |",
-            f"| peak roll (deg) | ≲ 1 | {r['peak_roll_deg']:.2f} |", "",
+            f"| measure | paper | measured |{head}", "| --- | --- | --- |" + (" --- |" if m else ""),
+            f"| fell | no | {_fmt(r['fallen'])} |" + (f" {_fmt(m['fallen'])} |" if m else ""),
+            f"| mean abs speed error after 1 s (m/s) | — | {r['mean_speed_error']:.4f} |"
+            + mid("mean_speed_error", ".4f"),
+            f"| speed over the last 2 s (m/s) | 1 | {r['final_speed']:.3f} |" + mid("final_speed", ".3f"),
+            f"| steady pitch (deg, + nose-down) | ≈ 5 | {r['steady_pitch_deg']:.1f} |" + mid("steady_pitch_deg", ".1f"),
+            f"| peak roll (deg) | ≲ 1 | {r['peak_roll_deg']:.2f} |" + mid("peak_roll_deg", ".2f"),
+            f"| peak roll over the last 2 s, at 1 m/s (deg) | — | {r.get('steady_peak_roll_deg', math.nan):.2f} |"
+            + mid("steady_peak_roll_deg", ".2f"), "",
             "The steady pitch is the lever-arm artefact of SPEC §3 (≈ 6.7° at 1 m/s with K = 4 in an "
-            "independent implementation); the paper's ≈ 5° is the same effect.", "",
+            "independent implementation); the paper's ≈ 5° is the same effect."
+            + (f" The peak roll is {'not ' if r.get('steady_peak_roll_deg', 0) >= 0.9 * r['peak_roll_deg'] else ''}"
+               f"a transient: the steady 1 m/s trot of the last 2 s rolls up to {r['steady_peak_roll_deg']:.2f}°. "
+               f"With the midpoint arm, which removes the pitch artefact, the peak roll is "
+               f"{m['peak_roll_deg']:.2f}°"
+               + (", so the roll goes with the nose-down pitch." if m['peak_roll_deg'] < 0.5 * r['peak_roll_deg']
+                  else ".") if m else ""), "",
             "![ramp](fig10_ramp.png)", ""]
 
 
@@ -565,7 +606,8 @@ def reproduce(out: str, *, quick: bool = False, only: tuple[str, ...] | None = N
         "",
         "Defaults everywhere: Table I weights, Table II body, SPEC §4 gait timings, N = 2 (gallops N = 3), "
         "K = 4, RK4 truth at ≤ 1 ms, every solve seeded as Table III case D (no warm start), "
-        "paper lever arm unless a column says midpoint.",
+        "paper lever arm unless a column says midpoint, the MPC's ω measured as Euler-angle rates "
+        "(eqs. 7–8) unless a table says body rate.",
         "",
     ]
     doc = os.path.join(out, "reproduction.md") if doc is None else doc

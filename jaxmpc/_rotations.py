@@ -171,6 +171,30 @@ def rot_to_euler(R):
     return jnp.stack([roll, pitch, yaw])
 
 
+def euler_rates(euler, w_body):
+    """Z-Y-X Euler-angle rates from the body angular velocity (paper eq. 7).
+
+    The inverse of ``ᴮω = B(Θ) Θ̇``: for ``R = Rz(ψ) Ry(φ) Rx(θ)``,
+    ``θ̇ = ω_x + tan φ (sin θ ω_y + cos θ ω_z)``,
+    ``φ̇ = cos θ ω_y − sin θ ω_z``, ``ψ̇ = (sin θ ω_y + cos θ ω_z) / cos φ``.
+    Near ``|φ| = π/2`` (where roll and yaw are no longer separately defined)
+    ``cos φ`` is kept at least 1e-6 in magnitude so the result stays finite.
+
+    Args:
+        euler: (3,) ``(roll θ, pitch φ, yaw ψ)``, rad.
+        w_body: (3,) body angular velocity ``ᴮω``, rad/s.
+
+    Returns:
+        (3,) ``Θ̇ = (θ̇, φ̇, ψ̇)``, rad/s.
+    """
+    euler, w = jnp.asarray(euler), jnp.asarray(w_body)
+    sr, cr = jnp.sin(euler[0]), jnp.cos(euler[0])
+    cp = jnp.cos(euler[1])
+    cp = jnp.where(jnp.abs(cp) < 1e-6, jnp.where(cp < 0, -1e-6, 1e-6), cp)
+    yz = sr * w[1] + cr * w[2]  # body rate about the pitch-rotated z axis
+    return jnp.stack([w[0] + jnp.sin(euler[1]) / cp * yz, cr * w[1] - sr * w[2], yz / cp])
+
+
 def quat_mul(a, b):
     """Hamilton product of two quaternions.
 

@@ -43,6 +43,7 @@ from jax import lax
 
 from jaxmpc._params import Params, hip_offsets
 from jaxmpc._rotations import (
+    euler_rates,
     euler_to_quat,
     quat_mul,
     quat_normalize,
@@ -326,21 +327,38 @@ def apply_push(state: TruthState, impulse, params: Params, angular_impulse=None)
     return state._replace(v=v, w=w)
 
 
-def measure(state: TruthState, previous_yaw) -> Array:
+ANGULAR_RATES = ("euler", "body")
+
+
+def measure(state: TruthState, previous_yaw, angular_rate: str = "euler") -> Array:
     """Control-model state ``x̂`` measured from the truth state (SPEC §3).
+
+    The control model's rotational kinematics are ``Θ̇ = ω`` (paper eqs. 7–8),
+    so by default its ``ω`` is measured as the Euler-angle rates ``Θ̇``
+    (:func:`~jaxmpc.rotations.euler_rates`), which makes the model's
+    first-stage ``Θ̇`` exact.  ``"body"`` feeds the body rate ``ᴮω`` instead
+    (SPEC §3's wording): the two agree at zero roll and pitch, but at the
+    pitch a pronk or a 2 m/s trot reaches with the paper's lever arm
+    (0.2–0.6 rad) the body rate's yaw component enters the model as roll rate,
+    and the closed loop's roll mode grows from round-off until it falls
+    (``docs/reproduction.md``).
 
     Args:
         state: truth state.
         previous_yaw: () yaw of the previous measurement, rad (the returned yaw
             is unwrapped to lie within π of it).
+        angular_rate: ``"euler"`` (``Θ̇``) or ``"body"`` (``ᴮω``).
 
     Returns:
         (12,) ``(p, Θ, v, ω)``: world position m, Z-Y-X ``(roll, pitch, yaw)``
-        of ``R`` rad, world velocity m/s, body angular velocity rad/s.
+        of ``R`` rad, world velocity m/s, angular rate rad/s as chosen.
     """
+    if angular_rate not in ANGULAR_RATES:
+        raise ValueError(f"angular_rate must be one of {ANGULAR_RATES}, got {angular_rate!r}")
     euler = rot_to_euler(state.rotation)
     yaw = unwrap_angle(euler[2], previous_yaw)
-    return jnp.concatenate([state.p, euler[:2], yaw[None], state.v, state.w])
+    rate = euler_rates(euler, state.w) if angular_rate == "euler" else state.w
+    return jnp.concatenate([state.p, euler[:2], yaw[None], state.v, rate])
 
 
 def energy(state: TruthState, params: Params, *, potential: bool = False) -> Array:

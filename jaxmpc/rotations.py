@@ -1,5 +1,6 @@
 """Rotation utilities (public namespace ``jaxmpc.rotations``): SO(3), Euler Z-Y-X, quaternions."""
 
+from jaxmpc._rotations import euler_rates as euler_rates
 from jaxmpc._rotations import euler_to_quat as euler_to_quat
 from jaxmpc._rotations import euler_to_rot as euler_to_rot
 from jaxmpc._rotations import quat_mul as quat_mul

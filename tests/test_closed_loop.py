@@ -337,6 +337,7 @@ def test_command_schedule_interpolation():
         (lambda: LoopConfig(duration=-1.0), "duration"),
         (lambda: LoopConfig(seed="E"), "seed"),
         (lambda: LoopConfig(divisions=0), "divisions"),
+        (lambda: LoopConfig(angular_rate="world"), "angular_rate"),
         (lambda: simulate(standing_start("trot", 1.0, commands=ramp_commands([2.0, 1.0], [0.5, 1.0])), CONFIG),
          "non-decreasing"),
         (lambda: simulate(standing_start("trot", 1.0, pushes=make_pushes([-1.0], [[1.0, 0, 0]])), CONFIG),

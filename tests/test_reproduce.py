@@ -55,9 +55,10 @@ def _fake_results():
             "max_abs_pitch": 0.1, "mean_pitch": 0.05, "reach_events": 0, "failures": 0, "iterations": 6.0}
     runs = {}
     for g, v in rp._gait_runs():
-        for arm in rp.ARM_LAG:
-            runs[f"{g}@{v:g}/{arm}"] = {**gait, "gait": g, "speed": v, "arm": arm}
+        for name in rp.VARIANTS:
+            runs[f"{g}@{v:g}/{name}"] = {**gait, "gait": g, "speed": v, "variant": name}
     runs["pronk@1/paper"].update(fallen=True, fall_time=18.4)
+    runs["trot@2/body"].update(fallen=True, fall_time=6.9)
     case = {"fallen": False, "fall_time": math.inf, "mean_speed_error": 0.01, "failures": 0, "solves": 20,
             "iterations_mean": 6.0, "iterations_std": 1.0, "solve_ms_mean": 4.0, "solve_ms_std": 0.5,
             "solve_ms_median": 4.0}
@@ -84,6 +85,8 @@ def test_report_states_the_measured_numbers(tmp_path):
     text = doc.read_text()
     assert "| pronk | 1 | falls at 18.4 s |" in text
     assert "Without a fall: 12 of 13 runs with the paper's arm, 13 of 13 with the midpoint arm." in text
+    assert "| trot | 2 | falls at 6.9 s |" in text
+    assert "Without a fall: 12 of 13 runs with the body rate." in text
     assert "Fastest case per gait: trot D, bound D, rotary_gallop D" in text
     assert "| 6.7 |" in text and "+0.930" in text
     assert "](../figures/fig5_footfalls.png)" in text  # figures linked relative to the report

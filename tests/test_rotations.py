@@ -9,6 +9,9 @@ Tolerances:
     GRAD_EXACT_TOL: analytic gradients at zero are reproduced to round-off.
     FD_TOL: central differences with ε = ∛eps have truncation + round-off
         error ≈ eps^(2/3) ≈ 4e-11 relative to the curvature scale; 1e-7 is safe.
+    RATE_FD_TOL: Euler rates against a central difference of rot_to_euler
+        along R exp(t[ω]×) with h = 1e-5: truncation h²·|d³Θ/dt³|/6 ≈ 1e-10
+        for |pitch| ≤ 1.2 (1/cos φ ≤ 2.8), round-off eps/h ≈ 2e-11; 1e-8.
 """
 
 import math
@@ -22,6 +25,7 @@ from scipy.spatial.transform import Rotation
 
 from helpers import central_difference
 from jaxmpc._rotations import (
+    euler_rates,
     euler_to_quat,
     euler_to_rot,
     quat_mul,
@@ -45,6 +49,7 @@ FD_TOL = 1e-7
 # d log(exp φ)/dφ = I: autodiff of the closed forms just outside their Taylor
 # regions loses ≈ eps/θ² (θ ≈ 0.02 → 5e-13); 1e-10 is a comfortable bound.
 JAC_TOL = 1e-10
+RATE_FD_TOL = 1e-8
 
 
 def _np_rx(a):
@@ -119,6 +124,30 @@ def test_euler_round_trip():
     # Pitch close to the singularity stays accurate (atan2 form, no arcsin).
     e = np.array([0.2, math.pi / 2 - 1e-6, -0.4])
     np.testing.assert_allclose(rot_to_euler(euler_to_rot(e))[1], e[1], rtol=0, atol=ROUND_TRIP_TOL)
+
+
+def test_euler_rates_are_the_derivative_of_the_measured_angles():
+    # Independent check of eq. (7)'s inverse: differentiate rot_to_euler along
+    # the body-rate flow Ṙ = R[ω]× (R(t) = R0 exp(t[ω]×), exact by scipy expm).
+    rng = np.random.default_rng(7)
+    h = 1e-5
+    for _ in range(20):
+        euler = np.array([rng.uniform(-2.5, 2.5), rng.uniform(-1.2, 1.2), rng.uniform(-2.5, 2.5)])
+        w = rng.normal(size=3)
+        r0 = _np_rz(euler[2]) @ _np_ry(euler[1]) @ _np_rx(euler[0])
+        ahead = np.asarray(rot_to_euler(jnp.asarray(r0 @ scipy.linalg.expm(h * _np_skew(w)))))
+        behind = np.asarray(rot_to_euler(jnp.asarray(r0 @ scipy.linalg.expm(-h * _np_skew(w)))))
+        fd = (ahead - behind) / (2 * h)
+        np.testing.assert_allclose(euler_rates(jnp.asarray(euler), jnp.asarray(w)), fd, rtol=0, atol=RATE_FD_TOL)
+    # At zero roll and pitch the Euler rates are the body rates (eq. 8).
+    w = np.array([0.3, -0.7, 1.1])
+    np.testing.assert_allclose(euler_rates(jnp.array([0.0, 0.0, 2.0]), jnp.asarray(w)), w, rtol=0, atol=0)
+    # Finite at the gimbal-lock pitch.
+    assert np.all(np.isfinite(euler_rates(jnp.array([0.1, math.pi / 2, 0.0]), jnp.asarray(w))))
+
+
+def _np_skew(v):
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def test_euler_to_quat_matches_euler_to_rot():

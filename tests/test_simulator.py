@@ -31,7 +31,7 @@ from scipy.integrate import solve_ivp
 
 from helpers import central_difference, tree_allclose
 from jaxmpc._params import Params, hip_offsets
-from jaxmpc._rotations import euler_to_rot, rot_to_euler
+from jaxmpc._rotations import euler_rates, euler_to_rot, rot_to_euler
 from jaxmpc._simulator import (
     DivisionResult,
     TruthState,
@@ -307,8 +307,13 @@ def test_energy_and_measure():
     np.testing.assert_allclose(x[:3], state.p, rtol=0, atol=0)
     np.testing.assert_allclose(x[3:6], [0.2, -0.3, 3.1 + 2 * math.pi], rtol=0, atol=1e-12)
     np.testing.assert_allclose(x[6:9], state.v, rtol=0, atol=0)
-    np.testing.assert_allclose(x[9:], state.w, rtol=0, atol=0)
+    np.testing.assert_allclose(x[9:], euler_rates(x[3:6], state.w), rtol=0, atol=0)
     np.testing.assert_allclose(measure(state, jnp.asarray(3.0))[5], 3.1, rtol=0, atol=1e-12)
+    body = measure(state, jnp.asarray(3.0), "body")
+    np.testing.assert_allclose(body[9:], state.w, rtol=0, atol=0)
+    np.testing.assert_allclose(body[:9], x[:9] - np.r_[np.zeros(5), 2 * math.pi, np.zeros(3)], rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="angular_rate"):
+        measure(state, jnp.asarray(3.0), "world")
 
 
 # ----------------------------------------------------------------------------
