@@ -153,7 +153,8 @@ def _cmd_run(args) -> int:
     config = LoopConfig(n_phases=gait.n_phases, divisions=4, duration=args.duration,
                         angular_rate=args.angular_rate)
     print(f"jaxmpc run: {gait.name} at {args.speed} m/s, yaw rate {args.yaw_rate} rad/s, {args.duration} s, "
-          f"{args.lever_arm} lever arm (compiling, then simulating) ...", flush=True)
+          f"{args.lever_arm} lever arm, ω measured as {args.angular_rate} rates (compiling, then simulating) ...",
+          flush=True)
     rollout = simulate(scenario, config, timing="per_solve")
     s = summary(rollout)
     os.makedirs(args.out, exist_ok=True)
