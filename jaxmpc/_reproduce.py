@@ -491,29 +491,27 @@ def _report_push(res) -> list[str]:
 
 def _report_ramp(res) -> list[str]:
     r = res["run"]
-    m = r.get("midpoint")
-    mid = (lambda key, fmt: f" {format(m[key], fmt)} |") if m else (lambda key, fmt: "")
-    head = " midpoint arm |" if m else ""
-    return ["## Acceleration to 1 m/s (Fig. 10)", "",
+    m = r["midpoint"]
+    rows = [("fell", "no", lambda x: _fmt(x["fallen"])),
+            ("mean abs speed error after 1 s (m/s)", "—", lambda x: f"{x['mean_speed_error']:.4f}"),
+            ("speed over the last 2 s (m/s)", "1", lambda x: f"{x['final_speed']:.3f}"),
+            ("steady pitch (deg, + nose-down)", "≈ 5", lambda x: f"{x['steady_pitch_deg']:.1f}"),
+            ("peak roll (deg)", "≲ 1", lambda x: f"{x['peak_roll_deg']:.2f}"),
+            ("peak roll over the last 2 s, at 1 m/s (deg)", "—", lambda x: f"{x['steady_peak_roll_deg']:.2f}")]
+    transient = r["steady_peak_roll_deg"] < 0.9 * r["peak_roll_deg"]
+    follows_pitch = m["peak_roll_deg"] < 0.5 * r["peak_roll_deg"]
+    return (["## Acceleration to 1 m/s (Fig. 10)", "",
             "Paper: the trot tracks a ramp to 1 m/s; pitch settles near 5° nose-down, roll within about 1°.", "",
-            f"| measure | paper | measured |{head}", "| --- | --- | --- |" + (" --- |" if m else ""),
-            f"| fell | no | {_fmt(r['fallen'])} |" + (f" {_fmt(m['fallen'])} |" if m else ""),
-            f"| mean abs speed error after 1 s (m/s) | — | {r['mean_speed_error']:.4f} |"
-            + mid("mean_speed_error", ".4f"),
-            f"| speed over the last 2 s (m/s) | 1 | {r['final_speed']:.3f} |" + mid("final_speed", ".3f"),
-            f"| steady pitch (deg, + nose-down) | ≈ 5 | {r['steady_pitch_deg']:.1f} |" + mid("steady_pitch_deg", ".1f"),
-            f"| peak roll (deg) | ≲ 1 | {r['peak_roll_deg']:.2f} |" + mid("peak_roll_deg", ".2f"),
-            f"| peak roll over the last 2 s, at 1 m/s (deg) | — | {r.get('steady_peak_roll_deg', math.nan):.2f} |"
-            + mid("steady_peak_roll_deg", ".2f"), "",
-            "The steady pitch is the lever-arm artefact of SPEC §3 (≈ 6.7° at 1 m/s with K = 4 in an "
-            "independent implementation); the paper's ≈ 5° is the same effect."
-            + (f" The peak roll is {'not ' if r.get('steady_peak_roll_deg', 0) >= 0.9 * r['peak_roll_deg'] else ''}"
-               f"a transient: the steady 1 m/s trot of the last 2 s rolls up to {r['steady_peak_roll_deg']:.2f}°. "
-               f"With the midpoint arm, which removes the pitch artefact, the peak roll is "
-               f"{m['peak_roll_deg']:.2f}°"
-               + (", so the roll goes with the nose-down pitch." if m['peak_roll_deg'] < 0.5 * r['peak_roll_deg']
-                  else ".") if m else ""), "",
-            "![ramp](fig10_ramp.png)", ""]
+            "| measure | paper | measured | midpoint arm |", "| --- | --- | --- | --- |"]
+            + [f"| {name} | {paper} | {cell(r)} | {cell(m)} |" for name, paper, cell in rows]
+            + ["",
+               "The steady pitch is the lever-arm artefact of SPEC §3 (≈ 6.7° at 1 m/s with K = 4 in an "
+               "independent implementation); the paper's ≈ 5° is the same effect. "
+               f"The peak roll is {'' if transient else 'not '}a transient: the steady 1 m/s trot of the last "
+               f"2 s rolls up to {r['steady_peak_roll_deg']:.2f}°. With the midpoint arm, which removes the pitch "
+               f"artefact, the peak roll is {m['peak_roll_deg']:.2f}°"
+               + (", so the roll goes with the nose-down pitch." if follows_pitch else "."), "",
+               "![ramp](fig10_ramp.png)", ""])
 
 
 def _report_turn(res) -> list[str]:

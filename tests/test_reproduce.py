@@ -67,7 +67,8 @@ def _fake_results():
                                 "recovered": True, "peak_roll": 0.5, "peak_pitch": 0.3, "reach_events": 1}
             for v in (0.0, 0.5, 1.0) for p in (0, 1)}
     ramp = {"fallen": False, "mean_speed_error": 0.005, "final_speed": 0.999, "steady_pitch_deg": 6.7,
-            "peak_roll_deg": 1.0}
+            "peak_roll_deg": 1.0, "steady_peak_roll_deg": 1.0}
+    ramp["midpoint"] = {**ramp, "steady_pitch_deg": -0.5, "peak_roll_deg": 0.4, "steady_peak_roll_deg": 0.4}
     turn = {"fallen": False, "mean_speed_error": 0.003, "turns": {
         "left": {"commanded": 1.0, "mean_yaw_rate": 0.93, "mean_roll": -0.04, "peak_abs_roll": 0.2,
                  "leans_into_turn": True},

@@ -135,8 +135,8 @@ def test_euler_rates_are_the_derivative_of_the_measured_angles():
         euler = np.array([rng.uniform(-2.5, 2.5), rng.uniform(-1.2, 1.2), rng.uniform(-2.5, 2.5)])
         w = rng.normal(size=3)
         r0 = _np_rz(euler[2]) @ _np_ry(euler[1]) @ _np_rx(euler[0])
-        ahead = np.asarray(rot_to_euler(jnp.asarray(r0 @ scipy.linalg.expm(h * _np_skew(w)))))
-        behind = np.asarray(rot_to_euler(jnp.asarray(r0 @ scipy.linalg.expm(-h * _np_skew(w)))))
+        ahead = np.asarray(rot_to_euler(jnp.asarray(r0 @ scipy.linalg.expm(h * np.asarray(skew(w))))))
+        behind = np.asarray(rot_to_euler(jnp.asarray(r0 @ scipy.linalg.expm(-h * np.asarray(skew(w))))))
         fd = (ahead - behind) / (2 * h)
         np.testing.assert_allclose(euler_rates(jnp.asarray(euler), jnp.asarray(w)), fd, rtol=0, atol=RATE_FD_TOL)
     # At zero roll and pitch the Euler rates are the body rates (eq. 8).
@@ -144,10 +144,6 @@ def test_euler_rates_are_the_derivative_of_the_measured_angles():
     np.testing.assert_allclose(euler_rates(jnp.array([0.0, 0.0, 2.0]), jnp.asarray(w)), w, rtol=0, atol=0)
     # Finite at the gimbal-lock pitch.
     assert np.all(np.isfinite(euler_rates(jnp.array([0.1, math.pi / 2, 0.0]), jnp.asarray(w))))
-
-
-def _np_skew(v):
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def test_euler_to_quat_matches_euler_to_rot():
