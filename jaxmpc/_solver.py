@@ -247,10 +247,6 @@ def required_sizes(problem: Problem) -> tuple[int, int]:
     return max(slots, 1), max(holds, 1)
 
 
-# Stage loops are lax.scans; unrolling them fuses more but multiplies compile time.
-_UNROLL = 1
-
-
 def _force_scale(problem: Problem):
     return problem.mass * jnp.linalg.norm(problem.gravity) / 4
 
@@ -364,14 +360,67 @@ def _stage_data(problem: Problem) -> _StageData:
                       hips_w=hips_w, node_weight=active.at[0].set(0.0))
 
 
-def _rollout(V, problem: Problem):
-    """The rollout of (9) from ``x̂_0`` given the stage variables ``V`` (T, 20): ``(X (T+1, 12), U (T, 24))``."""
-    def stage(x, inp):
-        x_next = _stage_next(x, inp[0], inp[1], problem)
-        return x_next, (x_next, _stage_input(x, inp[0], inp[1]))
+def _integration_matrices(dt):
+    """``(K_q, K_v)`` (T+1, T) with ``q_i = q_0 + t_i q̇_0 + (K_q δ)_i`` and ``q̇_i = q̇_0 + (K_v δ)_i``.
 
-    _, (X, U) = lax.scan(stage, problem.x0, (V, _stage_data(problem)), unroll=_UNROLL)
-    return jnp.concatenate([problem.x0[None], X], axis=0), U
+    The closed form of (9)'s ``q_{i+1} = q_i + Δt_i q̇_i + Δt_i/2 δ_i``,
+    ``q̇_{i+1} = q̇_i + δ_i`` for rate increments ``δ_i = Δt_i a_i``:
+    ``(K_v)_{ik} = [k < i]`` and ``(K_q)_{ik} = [k < i] (t_i − t_k − Δt_k/2)``,
+    ``t_i = Σ_{k<i} Δt_k``.  Also returns ``t`` (T+1,).
+    """
+    T = dt.shape[0]
+    t = jnp.concatenate([jnp.zeros(1, dt.dtype), jnp.cumsum(dt)])
+    before = jnp.arange(T)[None, :] < jnp.arange(T + 1)[:, None]  # k < i
+    k_pos = jnp.where(before, t[:, None] - t[None, :-1] - 0.5 * dt[None, :], 0.0)
+    return k_pos, before.astype(dt.dtype), t
+
+
+def _integrate(pos0, vel0, dv, dt):
+    """Positions and rates (T+1, ...) from the rate increments ``dv`` (T, ...): see :func:`_integration_matrices`.
+
+    One small matmul (``jnp.cumsum`` lowers to a reduce-window, several times
+    slower at these sizes); trailing axes (sensitivities) allowed.
+    """
+    T = dt.shape[0]
+    k_pos, k_vel, t = _integration_matrices(dt)
+    out = (jnp.concatenate([k_pos, k_vel], axis=0) @ dv.reshape(T, -1)).reshape((2, T + 1) + dv.shape[1:])
+    tb = t.reshape((-1,) + (1,) * (dv.ndim - 1))
+    pos0, vel0 = (jnp.reshape(a, (1,) * (dv.ndim - jnp.ndim(a)) + jnp.shape(a)) for a in (pos0, vel0))
+    return pos0 + tb * vel0 + out[0], vel0 + out[1]
+
+
+def _rollout(V, problem: Problem):
+    """The rollout of (9) from ``x̂_0`` given the stage variables ``V`` (T, 20): ``(X (T+1, 12), U (T, 24))``.
+
+    Equal to stepping :func:`jaxmpc._model.discrete_dynamics` stage by stage, but
+    without a sequential loop: in (5)–(10) nothing depends on roll, pitch or the
+    body rates, the linear acceleration ``Σf/m + g`` on nothing of the state, and
+    the yaw acceleration ``τ_z/I_z`` only on the positions and velocities (``R_z``
+    leaves the z torque unchanged).  So the translation, then the yaw, then roll
+    and pitch are each a double cumulative sum of known accelerations.
+    """
+    dt = problem.dt
+    T = dt.shape[0]
+    data = _stage_data(problem)
+    x0 = problem.x0
+    f = V[:, :12].reshape(T, 4, 3)
+    foot = V[:, 12:].reshape(T, 4, 2)
+    stance = data.contact[..., None]
+    f_net = jnp.sum(f, axis=1)
+    p, v = _integrate(x0[0:3], x0[6:9], dt[:, None] * (f_net / problem.mass + problem.gravity[None]), dt)
+    # World torque Σ_j ρ_j × f_j with ρ_j = r_j − lag Δt ṗ and, in stance, r_j = (p_j, 0) − p̂ (as _stage_input).
+    r_fixed = jnp.where(stance, jnp.concatenate([foot, jnp.zeros((T, 4, 1), foot.dtype)], axis=-1), data.r_ref)
+    f_stance = jnp.sum(jnp.where(stance, f, 0.0), axis=1)
+    lag = arm_lag_of(problem) * dt
+    tw = (jnp.sum(jnp.cross(r_fixed, f), axis=1) - jnp.cross(p[:-1], f_stance)
+          - lag[:, None] * jnp.cross(v[:-1], f_net))
+    inv_i = 1.0 / problem.inertia
+    psi, wz = _integrate(x0[5], x0[11], dt * tw[:, 2] * inv_i[2], dt)
+    alpha = inv_i[None] * jnp.einsum("tba,tb->ta", jax.vmap(rot_z)(psi[:-1]), tw)  # Ī⁻¹ R_z(ψ)ᵀ τ
+    th, wxy = _integrate(x0[3:5], x0[9:11], dt[:, None] * alpha[:, :2], dt)
+    X = jnp.concatenate([p, th, psi[:, None], v, wxy, wz[:, None]], axis=1)
+    U = jax.vmap(_stage_input)(X[:-1], V, data)
+    return X, U
 
 
 def _slot_maps(lay: Layout, T: int, dtype):
@@ -496,12 +545,22 @@ def _derivatives(z, lam, problem, lay) -> _Derivatives:
     BE = jnp.concatenate([jnp.einsum("st,sab->tasb", to_stage, fs * B_f).reshape(T, 12, 3 * S),
                           jnp.einsum("st,sk,sac->takc", to_stage, to_hold, B_p).reshape(T, 12, 2 * P)], axis=-1)
 
-    def sensitivity(z_i, inp):
-        a_i, be_i = inp
-        return a_i @ z_i + be_i, z_i
-
-    Z_T, Zi = lax.scan(sensitivity, jnp.zeros((12, n), dtype), (A, BE), unroll=_UNROLL)  # Zi[i] = dx_i/dz
-    Z = jnp.concatenate([Zi, Z_T[None]], axis=0)
+    # Forward sensitivities Z_{i+1} = A_i Z_i + B_i E_i without a sequential loop.  A_i =
+    # A0_i + N_i with A0_i = [[I, Δt I], [0, I]] (integration) and N_i = (Δt²/2; Δt)·∂a/∂x,
+    # where (see _rollout) ∂a/∂x is zero but for the angular rows in the columns p̂, ψ
+    # and ṗ, and ∂α_z/∂ψ = 0: the translation sensitivities integrate B_i E_i alone,
+    # the yaw ones add the terms in those, roll and pitch the terms in all three.
+    dv_e = BE[:, 6:, :]  # (T, 6, n) rate increments Δt ∂a/∂z
+    dv_n = A[:, 9:, :]  # (T, 3, 12) Δt ∂α/∂x (columns p̂, ψ, ṗ; the ω block of A is the identity)
+    dt = data.dt
+    z_p, z_v = _integrate(0.0, 0.0, dv_e[:, :3], dt)  # (T+1, 3, n)
+    dv_z = dv_e[:, 5] + jnp.sum(dv_n[:, 2, 0:3, None] * z_p[:-1] + dv_n[:, 2, 6:9, None] * z_v[:-1], axis=1)
+    z_psi, z_wz = _integrate(0.0, 0.0, dv_z, dt)  # (T+1, n)
+    dv_xy = dv_e[:, 3:5] + jnp.sum(dv_n[:, :2, 0:3, None] * z_p[:-1, None] + dv_n[:, :2, 6:9, None] * z_v[:-1, None],
+                                   axis=2) + dv_n[:, :2, 5, None] * z_psi[:-1, None]
+    z_th, z_wxy = _integrate(0.0, 0.0, dv_xy, dt)  # (T+1, 2, n)
+    Z = jnp.concatenate([z_p, z_th, z_psi[:, None], z_v, z_wxy, z_wz[:, None]], axis=1)  # (T+1, 12, n)
+    Zi = Z[:-1]
 
     # Per-slot quantities in the paper's variables.
     U = U.reshape(T, 4, 2, 3)
@@ -527,13 +586,30 @@ def _derivatives(z, lam, problem, lay) -> _Derivatives:
     lx = 2 * data.node_weight[:, None] * problem.Q[None, :] * (Xs - data.xd)
     lx = lx.at[:, :3].add(-to_stage.T @ dl_dr)
 
-    def backward(lam1, inp):
-        lx_i, a_i = inp
-        return lx_i + a_i.T @ lam1, lam1
+    # Backward costates λ_i = ℓ_x,i + A_iᵀ λ_{i+1} the same way, in the reverse order: roll,
+    # pitch and ω_x, ω_y integrate ℓ_x alone, ψ and ω_z add the N_iᵀ terms in those, p̂ and
+    # ṗ the N_iᵀ terms in every angular costate.  A_i's Θ and ω rows equal N_i's in the
+    # columns p̂, ṗ and (rows of roll, pitch, ω_x, ω_y) ψ.
+    n_th, n_w = A[:, 3:6, :], A[:, 9:12, :]  # (T, 3, 12)
+    terminal = 2 * problem.QT * (X[-1] - problem.xd[-1])
 
-    # costate[i] = λ_{i+1}, the multiplier of stage i's dynamics.
-    _, costate = lax.scan(backward, 2 * problem.QT * (X[-1] - problem.xd[-1]), (lx, A), reverse=True,
-                          unroll=_UNROLL)
+    def backward(g_pos, g_vel, last_pos, last_vel):
+        """``λ_{i+1}`` (i = 0..T−1) of ``λ_i = g_i + A0_iᵀ λ_{i+1}`` for one pair of (angle, rate) rows."""
+        dtb = dt.reshape((-1,) + (1,) * (g_pos.ndim - 1))
+        last_pos, last_vel = last_pos[None], last_vel[None]
+        tail = lambda g: jnp.flip(jnp.cumsum(jnp.flip(g, 0), axis=0), 0)  # noqa: E731  Σ_{k≥i} g_k
+        pos = jnp.concatenate([last_pos + tail(g_pos), last_pos], axis=0)  # λ_0 … λ_T
+        vel = jnp.concatenate([last_vel + tail(g_vel + dtb * pos[1:]), last_vel], axis=0)
+        return pos[1:], vel[1:]
+
+    c_th, c_wxy = backward(lx[:, 3:5], lx[:, 9:11], terminal[3:5], terminal[9:11])
+    c_psi, c_wz = backward(lx[:, 5] + jnp.sum(n_th[:, :2, 5] * c_th + n_w[:, :2, 5] * c_wxy, axis=1), lx[:, 11],
+                           terminal[5], terminal[11])
+    c_ang = jnp.concatenate([c_th, c_psi[:, None]], axis=1)
+    c_rate = jnp.concatenate([c_wxy, c_wz[:, None]], axis=1)
+    n_term = jnp.sum(n_th * c_ang[..., None] + n_w * c_rate[..., None], axis=1)  # (T, 12): N_iᵀ λ_{i+1}
+    c_p, c_v = backward(lx[:, 0:3] + n_term[:, 0:3], lx[:, 6:9] + n_term[:, 6:9], terminal[0:3], terminal[6:9])
+    costate = jnp.concatenate([c_p, c_ang, c_v, c_rate], axis=1)  # costate[i] = λ_{i+1}, stage i's multiplier
     cs = to_stage @ costate  # (S, 12)
     grad = jnp.concatenate([(fs * (dl_df + jnp.einsum("sab,sa->sb", B_f, cs))).reshape(-1),
                             (to_hold.T @ (dl_dr[:, :2] + jnp.einsum("sac,sa->sc", B_p, cs))).reshape(-1)])
@@ -542,8 +618,14 @@ def _derivatives(z, lam, problem, lay) -> _Derivatives:
     Wr = valid[:, None] * (2 * act[:, None] * Rm[:, :3] + mu[:, None] / lmax)  # (S, 3)
     Wx = 2 * jnp.concatenate([data.node_weight[:, None] * problem.Q[None, :], problem.QT[None]], axis=0)  # (T+1, 12)
     Wx = Wx.at[:T, :3].add(to_stage.T @ Wr)  # the ∂p̂ᵀ W_r ∂p̂ part of G_sᵀ W_r G_s
-    Zf = Z.reshape(-1, n)
-    H_gn = (Zf * Wx.reshape(-1, 1)).T @ Zf
+    # Σ_i Z_iᵀ W_i Z_i through the integration: each of the six (position, rate) channels
+    # c has Z_q = K_q δ_c, Z_v = K_v δ_c (δ_c (T, n) its rate increments), so its part is
+    # δ_cᵀ (K_qᵀ W_q K_q + K_vᵀ W_v K_v) δ_c: one product over 6T rows instead of 12(T+1).
+    k_pos, k_vel, _ = _integration_matrices(dt)
+    w_c = (jnp.einsum("it,ic,is->cts", k_pos, Wx[:, :6], k_pos)
+           + jnp.einsum("it,ic,is->cts", k_vel, Wx[:, 6:], k_vel))  # (6, T, T)
+    dv_c = jnp.concatenate([jnp.swapaxes(dv_e[:, :3], 0, 1), jnp.swapaxes(dv_xy, 0, 1), dv_z[None]], axis=0)
+    H_gn = jnp.einsum("cts,csn->ctn", w_c, dv_c).reshape(6 * T, n).T @ dv_c.reshape(6 * T, n)
     cross = -jnp.einsum("sk,sa,san->kan", to_hold, Wr[:, :2], Zs[:, :2]).reshape(2 * P, n)  # E_footᵀ W_r (−∂p̂)
     cross = jnp.concatenate([jnp.zeros((3 * S, n), dtype), cross], axis=0)
     diag = jnp.concatenate([(2 * fs**2 * act[:, None] * Rm[:, 3:]).reshape(-1), (to_hold.T @ Wr[:, :2]).reshape(-1)])

@@ -204,6 +204,41 @@ def test_closed_form_stage_jacobians_match_autodiff():
         np.testing.assert_allclose(np.asarray(B), np.asarray(B2), atol=1e-12)
 
 
+def test_closed_form_rollout_equals_stepping_the_model():
+    """The loop-free rollout equals stepping the model's discrete dynamics (9) stage by stage.
+
+    Flight, padding and feet already down in one horizon, turning (yaw far from
+    zero), both arm conventions; the stage variables are perturbed so every
+    force and foothold differs from the reference.
+    """
+    from jaxmpc._model import discrete_dynamics
+
+    for gait, phase in [("bound_flight", 1), ("rotary_gallop", 2)]:
+        base = jaxmpc.scenario_problem(gait, 1.5, 0.8, phase_index=phase, seed=4)
+        base = base._replace(x0=base.x0.at[5].set(1.1).at[3:5].set(jnp.array([0.2, -0.25])))
+        for lag in (0.0, 0.5):
+            q = base._replace(arm_lag=jnp.asarray(lag))
+            lay = sv.layout(q, 16, 6)
+            z = sv._encode(sv.Guess(q.xd.at[0].set(q.x0), q.uref), q, lay)
+            z = z + 0.05 * jnp.asarray(np.random.default_rng(1).normal(size=z.shape))
+            V = sv._stage_variables(z, q, lay)
+            X, U = sv._rollout(V, q)
+            data = sv._stage_data(q)
+
+            def step(x, inp):
+                v, d = inp
+                u = sv._stage_input(x, v, d)
+                x1 = discrete_dynamics(x, u, d.dt, q.mass, q.inertia, q.gravity, sv.arm_lag_of(q))
+                return x1, (x1, u)
+
+            _, (Xs, Us) = jax.lax.scan(step, q.x0, (V, data))
+            Xs = np.concatenate([np.asarray(q.x0)[None], np.asarray(Xs)], axis=0)
+            assert np.abs(Xs[:, 5]).min() > 0.5 and np.ptp(Xs[:, 5]) > 0.01  # far from zero yaw, and turning
+            # Round-off of two summation orders over ≤ 16 stages of O(1) states.
+            np.testing.assert_allclose(np.asarray(X), Xs, atol=1e-12)
+            np.testing.assert_allclose(np.asarray(U), np.asarray(Us), atol=1e-12)
+
+
 def test_gauss_newton_part_is_jtwj_of_the_rollout():
     """hess_gn = 2 Jᵀ W J of the weighted residuals (X − x_d, U − u_ref) plus the reach curvature Σ μ/l ∂rᵀ∂r."""
     p = jaxmpc.scenario_problem("bound_flight", 1.2, 0.5, phase_index=1, seed=2)
