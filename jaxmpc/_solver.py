@@ -915,23 +915,36 @@ def _step(state: _State, problem: Problem, lay: Layout, options: SolverOptions, 
         k_ls = jnp.where(jnp.any(ok), jnp.argmax(ok), _LINE_SEARCH_STEPS - 1)
     else:
         (f_exact, gn_matrix), exact_ok = _factor(der, s, lam, var_mask, prox, gn_lazy=True)
-        d_exact = direction(f_exact, _linalg.solve)
-        k_exact = line_search(d_exact, exact_ok)
 
-        # The exact-Hessian matrix can be positive definite only thanks to the barrier
-        # term; its direction then runs into the bounds (fraction-to-boundary step ≈ 0)
-        # or is cut by the line search.  Then take the damped Gauss–Newton direction
-        # where its accepted step is longer.  Needed only then (a real branch when
-        # solved one at a time; both sides run under vmap).
-        def with_gauss_newton(_):
+        def gauss_newton():
             d_gn = direction(_linalg.factor(gn_matrix), _linalg.solve)
-            k_gn = line_search(d_gn)
-            use = exact_ok & (d_exact[3] * 0.5 ** k_exact >= d_gn[3] * 0.5 ** k_gn)
-            pick = lambda a, b: jnp.where(use, a, b)  # noqa: E731
-            return jax.tree_util.tree_map(pick, d_exact, d_gn), pick(k_exact, k_gn), use
+            return d_gn, line_search(d_gn)
 
-        good = exact_ok & (d_exact[3] >= 0.5) & (k_exact < _EXACT_MAX_BACKTRACK)
-        d, k_ls, exact = lax.cond(good, lambda _: (d_exact, k_exact, exact_ok), with_gauss_newton, None)
+        def with_exact(_):
+            d_exact = direction(f_exact, _linalg.solve)
+            k_exact = line_search(d_exact)
+
+            # The exact-Hessian matrix can be positive definite only thanks to the barrier
+            # term; its direction then runs into the bounds (fraction-to-boundary step ≈ 0)
+            # or is cut by the line search.  Then take the damped Gauss–Newton direction
+            # where its accepted step is longer.
+            def or_gauss_newton(_):
+                d_gn, k_gn = gauss_newton()
+                use = d_exact[3] * 0.5 ** k_exact >= d_gn[3] * 0.5 ** k_gn
+                pick = lambda a, b: jnp.where(use, a, b)  # noqa: E731
+                return jax.tree_util.tree_map(pick, d_exact, d_gn), pick(k_exact, k_gn), use
+
+            good = (d_exact[3] >= 0.5) & (k_exact < _EXACT_MAX_BACKTRACK)
+            return lax.cond(good, lambda _: (d_exact, k_exact, jnp.asarray(True)), or_gauss_newton, None)
+
+        def without_exact(_):
+            d_gn, k_gn = gauss_newton()
+            return d_gn, k_gn, jnp.asarray(False)
+
+        # ∇²L not positive definite (about 40 % of the iterations of a perturbed trot, the
+        # first ones): Gauss–Newton alone, without the exact direction's solves and trial.
+        # Real branches when solved one at a time; under vmap every side runs.
+        d, k_ls, exact = lax.cond(exact_ok, with_exact, without_exact, None)
     dz, ds, dl, ap, ad, mu_t = d
     ap = ap * 0.5 ** k_ls.astype(z.dtype)
     lam_new = jnp.where(con_mask, lam + ad * dl, 0.0)
