@@ -916,35 +916,30 @@ def _step(state: _State, problem: Problem, lay: Layout, options: SolverOptions, 
     else:
         (f_exact, gn_matrix), exact_ok = _factor(der, s, lam, var_mask, prox, gn_lazy=True)
 
-        def gauss_newton():
-            d_gn = direction(_linalg.factor(gn_matrix), _linalg.solve)
-            return d_gn, line_search(d_gn)
+        def along(factor):
+            def search(_):
+                d_f = direction(factor(), _linalg.solve)
+                return d_f, line_search(d_f)
+            return search
 
-        def with_exact(_):
-            d_exact = direction(f_exact, _linalg.solve)
-            k_exact = line_search(d_exact)
+        def skipped(_):
+            zero = jnp.zeros((), z.dtype)
+            return ((jnp.zeros_like(z), jnp.zeros_like(s), jnp.zeros_like(lam), zero, zero, zero),
+                    jnp.zeros((), jnp.int32))
 
-            # The exact-Hessian matrix can be positive definite only thanks to the barrier
-            # term; its direction then runs into the bounds (fraction-to-boundary step ≈ 0)
-            # or is cut by the line search.  Then take the damped Gauss–Newton direction
-            # where its accepted step is longer.
-            def or_gauss_newton(_):
-                d_gn, k_gn = gauss_newton()
-                use = d_exact[3] * 0.5 ** k_exact >= d_gn[3] * 0.5 ** k_gn
-                pick = lambda a, b: jnp.where(use, a, b)  # noqa: E731
-                return jax.tree_util.tree_map(pick, d_exact, d_gn), pick(k_exact, k_gn), use
-
-            good = (d_exact[3] >= 0.5) & (k_exact < _EXACT_MAX_BACKTRACK)
-            return lax.cond(good, lambda _: (d_exact, k_exact, jnp.asarray(True)), or_gauss_newton, None)
-
-        def without_exact(_):
-            d_gn, k_gn = gauss_newton()
-            return d_gn, k_gn, jnp.asarray(False)
-
-        # ∇²L not positive definite (about 40 % of the iterations of a perturbed trot, the
-        # first ones): Gauss–Newton alone, without the exact direction's solves and trial.
-        # Real branches when solved one at a time; under vmap every side runs.
-        d, k_ls, exact = lax.cond(exact_ok, with_exact, without_exact, None)
+        # Where ∇²L is not positive definite (about 40 % of the iterations of a perturbed
+        # trot, the first ones), no exact direction.  The exact-Hessian matrix can also be
+        # positive definite only thanks to the barrier term; its direction then runs into
+        # the bounds (fraction-to-boundary step ≈ 0) or is cut by the line search.  Then
+        # the damped Gauss–Newton direction is taken where its accepted step is longer.
+        # Real branches when solved one at a time; under vmap both sides of each run, so
+        # each direction is computed once.
+        d_exact, k_exact = lax.cond(exact_ok, along(lambda: f_exact), skipped, None)
+        good = exact_ok & (d_exact[3] >= 0.5) & (k_exact < _EXACT_MAX_BACKTRACK)
+        d_gn, k_gn = lax.cond(good, skipped, along(lambda: _linalg.factor(gn_matrix)), None)
+        exact = good | (exact_ok & (d_exact[3] * 0.5 ** k_exact >= d_gn[3] * 0.5 ** k_gn))
+        pick = lambda a, b: jnp.where(exact, a, b)  # noqa: E731
+        d, k_ls = jax.tree_util.tree_map(pick, d_exact, d_gn), pick(k_exact, k_gn)
     dz, ds, dl, ap, ad, mu_t = d
     ap = ap * 0.5 ** k_ls.astype(z.dtype)
     lam_new = jnp.where(con_mask, lam + ad * dl, 0.0)
