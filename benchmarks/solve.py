@@ -733,7 +733,7 @@ def sec_float32(sz: Sizes) -> dict:
 
 def sec_convergence(sz: Sizes, gait: str) -> dict:
     """(e) convergence over perturbed problems of one gait, objectives against IPOPT."""
-    jax, _, jaxmpc, S = _jax()
+    jax, jnp, jaxmpc, S = _jax()
     N = jaxmpc.get_gait(gait).n_phases
     K = 4
     rng = np.random.default_rng(11 + STUDY_GAITS.index(gait))
@@ -777,21 +777,41 @@ def sec_convergence(sz: Sizes, gait: str) -> dict:
                     lower=sum(1 for r, x in zip(rows, rel) if x is not None and r["converged"] and x < -AGREE_RTOL),
                     higher=sum(1 for r, x in zip(rows, rel) if x is not None and r["converged"] and x > AGREE_RTOL),
                     both=sum(1 for r, i in zip(rows, ip) if r["converged"] and i["success"]))
+    cross_confirmed = 0
     for k, (r, m) in enumerate(zip(rows, meta)):
         x = rel[k] if ip is not None else None
         bad_obj = x is not None and r["converged"] and abs(x) > AGREE_RTOL
+        from_ours = from_ipopt = "–"
+        if bad_obj:
+            # Two different KKT points, or one solver stopped short?  Start each solver at the
+            # other's solution: if each stays there, both points are local minima of the same
+            # nonconvex problem (the bilinear r × f of (5)) and the seeds led to different ones.
+            from benchmarks import peers
+
+            a = peers.solve_ipopt(problems[k], (np.asarray(sol.X[k]), np.asarray(sol.U[k])))
+            b_ref = peers.solve_ipopt(problems[k])
+            b = S.solve_problem(problems[k], init=S.Guess(jnp.asarray(b_ref.X), jnp.asarray(b_ref.U)))
+            stays_a = a.success and abs(rel_diff(r["objective"], a.objective)) <= AGREE_RTOL
+            b_conv = float(b.violation) <= VIOL_TOL and float(b.stationarity) <= STAT_TOL
+            stays_b = b_conv and abs(rel_diff(float(b.objective), b_ref.objective)) <= AGREE_RTOL
+            cross_confirmed += int(stays_a and stays_b)
+            from_ours = f"{fmt(a.objective, 6)} ({'stays' if stays_a else 'moves'})"
+            from_ipopt = f"{fmt(float(b.objective), 6)} ({'stays' if stays_b else 'moves'})"
         if not r["converged"] or bad_obj:
             fails.append([m["phase"], fmt(m["speed"]), fmt(m["yaw_rate"]), m["seed"], status_name(r["status"]),
                           r["iterations"], fmt(r["violation"]), fmt(r["stationarity"]), fmt(r["objective"], 6),
                           fmt(ip[k]["objective"], 6) if ip is not None else "–",
                           (("yes" if ip[k]["success"] else "no") if ip is not None else "–"),
-                          fmt(x) if x is not None else "–"])
+                          fmt(x) if x is not None else "–", from_ours, from_ipopt])
+    if ip is not None:
+        line["cross_confirmed"] = cross_confirmed
     md = ""
     if fails:
         md = (f"<details><summary>{gait}: {len(fails)} problems not converged or not agreeing with IPOPT "
               f"(scenario_problem(\"{gait}\", speed, yaw_rate, phase, seed), N={N}, K={K})</summary>\n\n"
               + table(["phase", "speed", "yaw rate", "seed", "status", "iters", "violation", "stationarity",
-                       "objective", "IPOPT objective", "IPOPT ok", "rel. diff"], fails) + "\n</details>\n\n")
+                       "objective", "IPOPT objective", "IPOPT ok", "rel. diff", "IPOPT started at ours",
+                       "jaxmpc started at IPOPT's"], fails) + "\n</details>\n\n")
     return {"parts": {"e_fail": md}, "data": {"line": line}}
 
 
@@ -1092,12 +1112,17 @@ def build_report(results: dict, info: dict, quick: bool, sz: Sizes, started: str
         for ln in lines:
             rows.append([ln["gait"], ln["N"], ln["n"], f"{ln['converged']}/{ln['n']} ({100 * ln['converged'] / ln['n']:.0f}%)",
                          fmt(ln["mean_iters"]), ln["status"], ln.get("ipopt_converged", "–"), ln.get("both", "–"),
-                         ln.get("agree", "–"), ln.get("lower", "–"), ln.get("higher", "–"), f"{ln['batch_s']:.1f}"])
+                         ln.get("agree", "–"), ln.get("lower", "–"), ln.get("higher", "–"),
+                         ln.get("cross_confirmed", "–"), f"{ln['batch_s']:.1f}"])
         out.append("Speeds U(0, 2.5) m/s, yaw rates U(−1.5, 1.5) rad/s, every phase, K = 4, the gait's N; "
                    "`solve_problem` on the whole batch (default options).\n\n"
                    + table(["gait", "N", "problems", "jaxmpc converged", "mean iters", "statuses", "IPOPT converged",
                             "both converged", f"agree ≤ {AGREE_RTOL:g}", "jaxmpc lower", "jaxmpc higher",
-                            "batch wall s (incl. compile)"], rows) + "\n")
+                            "of those, both points local minima", "batch wall s (incl. compile)"], rows)
+                   + "\nWhere the objectives differ, each solver is started at the other's solution: "
+                   "'both points local minima' counts the problems where each stays at its start (IPOPT "
+                   "converges there and jaxmpc converges at IPOPT's point, objectives unchanged to "
+                   f"{AGREE_RTOL:g}): two KKT points of one nonconvex problem, reached from the same seed.\n")
     out.append(parts("convergence:", "e_fail") + failures("convergence:"))
     out.append("## (f) Horizon scaling (trot, K = 4, single solves)\n\n")
     out.append(parts("horizon", "f") + failures("horizon"))

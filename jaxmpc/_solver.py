@@ -389,6 +389,24 @@ def _integrate(pos0, vel0, dv, dt):
     return pos0 + tb * vel0 + out[0], vel0 + out[1]
 
 
+def _costate_matrices(dt):
+    """``(U, D, c)``: the closed form of the backward recursion ``λ_i = g_i + A0_iᵀ λ_{i+1}``.
+
+    With ``A0_i = [[I, Δt_i I], [0, I]]`` the angle and rate costates obey
+    ``a_i = g_i + a_{i+1}``, ``w_i = h_i + Δt_i a_{i+1} + w_{i+1}`` from the
+    terminal ``(a_T, w_T)``; so ``a_{i+1} = a_T + (U g)_i`` and
+    ``w_{i+1} = w_T + c_i a_T + (U h)_i + (D g)_i`` with ``U_ij = [j > i]``,
+    ``D_ij = [j > i] (t_j − t_{i+1})`` and ``c_i = t_T − t_{i+1}`` (``t`` as in
+    :func:`_integration_matrices`).  The transpose of the forward closed form:
+    small matmuls instead of reversed cumulative sums.
+    """
+    T = dt.shape[0]
+    t = jnp.concatenate([jnp.zeros(1, dt.dtype), jnp.cumsum(dt)])
+    after = jnp.arange(T)[None, :] > jnp.arange(T)[:, None]  # j > i
+    dn = jnp.where(after, t[None, :-1] - t[1:, None], 0.0)
+    return after.astype(dt.dtype), dn, t[-1] - t[1:]
+
+
 def _rollout(V, problem: Problem):
     """The rollout of (9) from ``x̂_0`` given the stage variables ``V`` (T, 20): ``(X (T+1, 12), U (T, 24))``.
 
@@ -584,7 +602,7 @@ def _derivatives(z, lam, problem, lay) -> _Derivatives:
     dl_dr = 2 * act[:, None] * Rm[:, :3] * (r - uref[:, 0]) + mu[:, None] * d / lmax  # (S, 3)
     dl_df = 2 * act[:, None] * Rm[:, 3:] * (f - uref[:, 1])
     lx = 2 * data.node_weight[:, None] * problem.Q[None, :] * (Xs - data.xd)
-    lx = lx.at[:, :3].add(-to_stage.T @ dl_dr)
+    lx = lx - jnp.pad(to_stage.T @ dl_dr, ((0, 0), (0, 9)))
 
     # Backward costates λ_i = ℓ_x,i + A_iᵀ λ_{i+1} the same way, in the reverse order: roll,
     # pitch and ω_x, ω_y integrate ℓ_x alone, ψ and ω_z add the N_iᵀ terms in those, p̂ and
@@ -593,14 +611,15 @@ def _derivatives(z, lam, problem, lay) -> _Derivatives:
     n_th, n_w = A[:, 3:6, :], A[:, 9:12, :]  # (T, 3, 12)
     terminal = 2 * problem.QT * (X[-1] - problem.xd[-1])
 
+    up, dn, c_last = _costate_matrices(dt)
+
     def backward(g_pos, g_vel, last_pos, last_vel):
         """``λ_{i+1}`` (i = 0..T−1) of ``λ_i = g_i + A0_iᵀ λ_{i+1}`` for one pair of (angle, rate) rows."""
-        dtb = dt.reshape((-1,) + (1,) * (g_pos.ndim - 1))
-        last_pos, last_vel = last_pos[None], last_vel[None]
-        tail = lambda g: jnp.flip(jnp.cumsum(jnp.flip(g, 0), axis=0), 0)  # noqa: E731  Σ_{k≥i} g_k
-        pos = jnp.concatenate([last_pos + tail(g_pos), last_pos], axis=0)  # λ_0 … λ_T
-        vel = jnp.concatenate([last_vel + tail(g_vel + dtb * pos[1:]), last_vel], axis=0)
-        return pos[1:], vel[1:]
+        g = jnp.concatenate([g_pos, g_vel], axis=0).reshape(2 * T, -1)
+        out = (jnp.concatenate([jnp.concatenate([up, jnp.zeros_like(up)], axis=1),
+                                jnp.concatenate([dn, up], axis=1)], axis=0) @ g).reshape((2,) + g_pos.shape)
+        cb = c_last.reshape((-1,) + (1,) * (g_pos.ndim - 1))
+        return last_pos[None] + out[0], last_vel[None] + cb * last_pos[None] + out[1]
 
     c_th, c_wxy = backward(lx[:, 3:5], lx[:, 9:11], terminal[3:5], terminal[9:11])
     c_psi, c_wz = backward(lx[:, 5] + jnp.sum(n_th[:, :2, 5] * c_th + n_w[:, :2, 5] * c_wxy, axis=1), lx[:, 11],
@@ -617,7 +636,7 @@ def _derivatives(z, lam, problem, lay) -> _Derivatives:
     # Gauss–Newton part.  W_r = lever-arm weights (cost and reach curvature).
     Wr = valid[:, None] * (2 * act[:, None] * Rm[:, :3] + mu[:, None] / lmax)  # (S, 3)
     Wx = 2 * jnp.concatenate([data.node_weight[:, None] * problem.Q[None, :], problem.QT[None]], axis=0)  # (T+1, 12)
-    Wx = Wx.at[:T, :3].add(to_stage.T @ Wr)  # the ∂p̂ᵀ W_r ∂p̂ part of G_sᵀ W_r G_s
+    Wx = Wx + jnp.pad(to_stage.T @ Wr, ((0, 1), (0, 9)))  # the ∂p̂ᵀ W_r ∂p̂ part of G_sᵀ W_r G_s
     # Σ_i Z_iᵀ W_i Z_i through the integration: each of the six (position, rate) channels
     # c has Z_q = K_q δ_c, Z_v = K_v δ_c (δ_c (T, n) its rate increments), so its part is
     # δ_cᵀ (K_qᵀ W_q K_q + K_vᵀ W_v K_v) δ_c: one product over 6T rows instead of 12(T+1).
@@ -651,7 +670,7 @@ def _derivatives(z, lam, problem, lay) -> _Derivatives:
     u = to_stage.T @ jnp.einsum("scn,sc->sn", P_rho, jnp.cross(f, a1))
     h = to_stage.T @ jnp.sum(a2 * jnp.cross(rho, f), axis=-1)
     M = (u + 0.5 * h[:, None] * P_psi).T @ P_psi
-    M = M.at[:, : 3 * S].add(M_f)
+    M = M + jnp.pad(M_f, ((0, 0), (0, n - 3 * S)))
     H = H_gn + M + M.T
 
     mu_f = problem.mu
