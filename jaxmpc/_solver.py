@@ -95,7 +95,8 @@ class SolverOptions:
     Attributes:
         max_iterations: iteration cap of the bounded loop.
         tol_violation: max constraint violation at exit, SI units (m, N).
-        tol_stationarity: scaled stationarity ``‖∇_z L‖∞ / max(1, ‖∇_z f‖∞)``.
+        tol_stationarity: scaled stationarity ``‖∇_z L‖∞ / max(1, ‖∇_z f‖∞, ‖∇_z f(z_0)‖∞ / 100)``
+            (the last: IPOPT's gradient-based objective scaling at the start).
         tol_complementarity: average complementarity ``sᵀλ / m``.
         max_slots: force slots (stance foot-stages) S; ``None``: 4·T, which always fits.
         max_footholds: foothold slots (stances begun in the horizon) P; ``None``: 4·T.
@@ -816,6 +817,8 @@ class _State(NamedTuple):
     # measures at z
     stationarity: jnp.ndarray
     complementarity: jnp.ndarray
+    # ‖∇f‖∞ at the starting point / _GRADIENT_SCALE (set by the first iteration)
+    start_gradient: jnp.ndarray
 
 
 def _masks(lay: Layout):
@@ -830,6 +833,11 @@ _LINE_SEARCH_STEPS = 6
 _EXACT_MAX_BACKTRACK = 3
 # Below this primal infeasibility (scaled units) steps must decrease the barrier objective.
 _THETA_MIN = 1e-4
+# Stationarity is relative to the larger of ‖∇f‖∞ at the iterate and ‖∇f‖∞ at the start
+# over this: IPOPT's gradient-based objective scaling (nlp_scaling_max_gradient = 100)
+# applies the latter.  With no active constraint ∇f → 0, and the first alone would make
+# the test absolute (‖∇L‖∞ ≤ 1e-6 on costs of ~1e3 with start gradients ~1e5).
+_GRADIENT_SCALE = 100.0
 
 
 def _max_step(v, dv):
@@ -845,7 +853,8 @@ def _step(state: _State, problem: Problem, lay: Layout, options: SolverOptions, 
     der = _derivatives(z, lam, problem, lay)
     m = jnp.maximum(jnp.sum(con_mask), 1)
     grad_f = der.grad_l - der.jac_g.T @ lam
-    scale = jnp.maximum(1.0, jnp.max(jnp.abs(grad_f)))
+    start_gradient = jnp.where(state.k == 0, jnp.max(jnp.abs(grad_f)) / _GRADIENT_SCALE, state.start_gradient)
+    scale = jnp.maximum(jnp.maximum(1.0, jnp.max(jnp.abs(grad_f))), start_gradient)
     if jnp.finfo(z.dtype).nmant < 52:
         # In low precision ∇L carries the round-off of the terms it sums: the
         # condensed cost gradient (of the size of the cost per unit of z) and
@@ -978,6 +987,7 @@ def _step(state: _State, problem: Problem, lay: Layout, options: SolverOptions, 
         status=jnp.where(state.done, state.status, status).astype(jnp.int32),
         stationarity=jnp.where(state.done, state.stationarity, stat),
         complementarity=jnp.where(state.done, state.complementarity, mu),
+        start_gradient=start_gradient,
     )
 
 
@@ -990,7 +1000,8 @@ def _initial_state(z0, problem, lay):
     lam0 = jnp.where(con_mask, 1.0, 0.0)
     zero = jnp.zeros((), z0.dtype)
     return _State(z=z0, s=s0, lam=lam0, k=jnp.zeros((), jnp.int32), done=jnp.asarray(False),
-                  status=jnp.asarray(Status.MAX_ITERATIONS, jnp.int32), stationarity=zero, complementarity=zero)
+                  status=jnp.asarray(Status.MAX_ITERATIONS, jnp.int32), stationarity=zero, complementarity=zero,
+                  start_gradient=zero)
 
 
 def _run(z0, problem, lay, options: SolverOptions) -> _State:
