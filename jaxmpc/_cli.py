@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from jaxmpc._params import LEVER_ARMS
+
 
 def _add_problem(sub) -> None:
     p = sub.add_parser("problem", help="build one PR-MPC problem and write it as .npz")
@@ -111,7 +113,7 @@ def _add_run(sub) -> None:
     p.add_argument("--duration", type=float, default=5.0, help="simulated time, s")
     p.add_argument("--push", action="append", default=[], metavar="T:JX,JY,JZ",
                    help="impulse (N s) at the first phase start at or after time T (s); repeatable")
-    p.add_argument("--lever-arm", choices=("paper", "midpoint"), default="paper",
+    p.add_argument("--lever-arm", choices=tuple(LEVER_ARMS), default="paper",
                    help="lever arms of the MPC model: eq. (9) as printed, or the midpoint arm of SPEC §3")
     p.add_argument("--angular-rate", choices=("euler", "body"), default="euler",
                    help="what the MPC's ω is measured as: Euler-angle rates (Θ̇ = ω, eqs. 7-8) or the body rate")
@@ -130,9 +132,6 @@ def _parse_push(text: str):
         raise ValueError(f"--push must look like T:JX,JY,JZ (e.g. 2.0:-23.1,8.25,0), got {text!r}") from None
 
 
-_ARM_LAG = {"paper": 0.0, "midpoint": 0.5}
-
-
 def _cmd_run(args) -> int:
     import dataclasses
     import json
@@ -149,7 +148,7 @@ def _cmd_run(args) -> int:
     pushes = [_parse_push(p) for p in args.push]
     scenario = standing_start(gait, args.speed, yaw_rate=args.yaw_rate,
                               pushes=make_pushes([t for t, _ in pushes], [j for _, j in pushes]) if pushes else None)
-    scenario = scenario._replace(model=dataclasses.replace(scenario.model, arm_lag=_ARM_LAG[args.lever_arm]))
+    scenario = scenario._replace(model=dataclasses.replace(scenario.model, arm_lag=LEVER_ARMS[args.lever_arm]))
     config = LoopConfig(n_phases=gait.n_phases, divisions=4, duration=args.duration,
                         angular_rate=args.angular_rate)
     print(f"jaxmpc run: {gait.name} at {args.speed} m/s, yaw rate {args.yaw_rate} rad/s, {args.duration} s, "

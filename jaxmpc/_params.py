@@ -63,6 +63,10 @@ class Params:
     arm_lag: float = 0.0
 
 
+# Named values of ``Params.arm_lag``: eq. (9) as printed, and the midpoint arm of SPEC §3.
+LEVER_ARMS = {"paper": 0.0, "midpoint": 0.5}
+
+
 def hip_offsets(params: Params):
     """Hip positions in the body frame (SPEC §1).
 

@@ -40,6 +40,7 @@ from jaxmpc._closed_loop import (
     time_solves,
 )
 from jaxmpc._gaits import GAITS
+from jaxmpc._params import LEVER_ARMS
 from jaxmpc._plots import _figure, _member, _touchdowns, _trajectory, plot_footfalls, plot_states
 
 __all__ = ["EXPERIMENTS", "reproduce"]
@@ -47,7 +48,6 @@ __all__ = ["EXPERIMENTS", "reproduce"]
 #: Experiment names, in the order they run.
 EXPERIMENTS = ("gaits", "cases", "push", "ramp", "turn")
 
-ARM_LAG = {"paper": 0.0, "midpoint": 0.5}
 #: Gait-run variants: (lever arm, what the MPC's ω is measured as).  "body" is
 #: SPEC §3's body-rate wording, run beside the default to show why it is not.
 VARIANTS = {"paper": ("paper", "euler"), "midpoint": ("midpoint", "euler"), "body": ("paper", "body")}
@@ -175,7 +175,7 @@ def _exp_gaits(sizes: Sizes, out: str, log: Callable) -> dict:
         for rate in sorted({rate for _, rate in VARIANTS.values()}):
             keys = [(g, v, name) for g, v in runs if _n_phases(g) == n_ph
                     for name, (_, r) in VARIANTS.items() if r == rate]
-            scenarios = [_with_arm(standing_start(g, v), ARM_LAG[VARIANTS[name][0]]) for g, v, name in keys]
+            scenarios = [_with_arm(standing_start(g, v), LEVER_ARMS[VARIANTS[name][0]]) for g, v, name in keys]
             config = LoopConfig(n_phases=n_ph, duration=sizes.gaits, log_plans=False, angular_rate=rate)
             start = time.perf_counter()
             rollouts = _batch(scenarios, config)
@@ -274,7 +274,7 @@ def _ramp_measures(r: Rollout, sizes: Sizes) -> dict:
 def _exp_ramp(sizes: Sizes, out: str, log: Callable) -> dict:
     commands = ramp_commands([0.0, sizes.ramp_end], [0.0, 1.0])
     scenario = standing_start("trot", 0.0, commands=commands)
-    paper, midpoint = _batch([scenario, _with_arm(scenario, ARM_LAG["midpoint"])],
+    paper, midpoint = _batch([scenario, _with_arm(scenario, LEVER_ARMS["midpoint"])],
                              LoopConfig(duration=sizes.ramp))
     result = _ramp_measures(paper, sizes)
     result["midpoint"] = _ramp_measures(midpoint, sizes)

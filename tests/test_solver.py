@@ -175,6 +175,36 @@ def test_one_compiled_solver_serves_all_gaits_and_phases(solve8):
     assert solve8._cache_size() - before <= 1
 
 
+def test_stationarity_is_the_scaled_kkt_residual(solve8):
+    """``Solution.stationarity`` is ``‖∇L‖∞ / max(1, ‖∇f(z*)‖∞, ‖∇f(z₀)‖∞ / 100)``, ∇L by autodiff."""
+    in_effect = []
+    for gait, speed, yaw, seed in [("trot", 0.5, 0.0, 1), ("trot", 1.5, 0.8, 2), ("bound", 1.0, 0.0, 3)]:
+        p = jaxmpc.scenario_problem(gait, speed, yaw, seed=seed)
+        sol = solve8(p)
+        assert int(sol.status) == sv.Status.SUCCESS
+        lay = sv.layout(p, T8.max_slots, T8.max_footholds)
+        valid = lay.slot_valid
+        lam_f = jnp.where(valid[:, None], sol.friction_multiplier[lay.slot_stage, lay.slot_foot], 0.0)
+        lam_r = jnp.where(valid, sol.reach_multiplier[lay.slot_stage, lay.slot_foot], 0.0)
+
+        def lagrangian(z, p=p, lay=lay, lam_f=lam_f, lam_r=lam_r):
+            return (sv._cost(z, p, lay) + jnp.dot(lam_f.reshape(-1), sv._friction(z, p, lay))
+                    + jnp.dot(lam_r, sv._reach(z, p, lay)))
+
+        z0 = sv._encode(sv.Guess(p.xd.at[0].set(p.x0), p.uref), p, lay)
+        grad_l = jax.grad(lagrangian)(sol.z)
+        grad_f = jax.grad(sv._cost)(sol.z, p, lay)
+        start = float(jnp.max(jnp.abs(jax.grad(sv._cost)(z0, p, lay)))) / 100
+        scale = max(1.0, float(jnp.max(jnp.abs(grad_f))), start)
+        in_effect.append(start >= scale)
+        # The closed-form and autodiff ∇L differ by round-off of terms of size ‖∇f‖ (~1e-12
+        # relative), far below a converged ‖∇L‖ (~1e-7 of the scale).
+        np.testing.assert_allclose(float(sol.stationarity), float(jnp.max(jnp.abs(grad_l))) / scale,
+                                   rtol=1e-3, atol=1e-12)
+    # The start term decides at least one of these (no active constraint: ∇f(z*) → 0).
+    assert any(in_effect), in_effect
+
+
 def test_structured_derivatives_match_autodiff():
     for gait, phase in [("bound_flight", 1)]:  # flight, padding and feet already down in one horizon
         p = jaxmpc.scenario_problem(gait, 1.2, 0.5, phase_index=phase, seed=2)
