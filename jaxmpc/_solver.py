@@ -361,6 +361,11 @@ def _stage_data(problem: Problem) -> _StageData:
                       hips_w=hips_w, node_weight=active.at[0].set(0.0))
 
 
+def _node_times(dt):
+    """``t`` (T+1,): node times ``t_i = Σ_{k<i} Δt_k`` of the horizon."""
+    return jnp.concatenate([jnp.zeros(1, dt.dtype), jnp.cumsum(dt)])
+
+
 def _integration_matrices(dt):
     """``(K_q, K_v)`` (T+1, T) with ``q_i = q_0 + t_i q̇_0 + (K_q δ)_i`` and ``q̇_i = q̇_0 + (K_v δ)_i``.
 
@@ -370,7 +375,7 @@ def _integration_matrices(dt):
     ``t_i = Σ_{k<i} Δt_k``.  Also returns ``t`` (T+1,).
     """
     T = dt.shape[0]
-    t = jnp.concatenate([jnp.zeros(1, dt.dtype), jnp.cumsum(dt)])
+    t = _node_times(dt)
     before = jnp.arange(T)[None, :] < jnp.arange(T + 1)[:, None]  # k < i
     k_pos = jnp.where(before, t[:, None] - t[None, :-1] - 0.5 * dt[None, :], 0.0)
     return k_pos, before.astype(dt.dtype), t
@@ -391,7 +396,7 @@ def _integrate(pos0, vel0, dv, dt):
 
 
 def _costate_matrices(dt):
-    """``(U, D, c)``: the closed form of the backward recursion ``λ_i = g_i + A0_iᵀ λ_{i+1}``.
+    """``([[U, 0], [D, U]] (2T, 2T), c (T,))``: the closed form of the backward recursion ``λ_i = g_i + A0_iᵀ λ_{i+1}``.
 
     With ``A0_i = [[I, Δt_i I], [0, I]]`` the angle and rate costates obey
     ``a_i = g_i + a_{i+1}``, ``w_i = h_i + Δt_i a_{i+1} + w_{i+1}`` from the
@@ -399,13 +404,15 @@ def _costate_matrices(dt):
     ``w_{i+1} = w_T + c_i a_T + (U h)_i + (D g)_i`` with ``U_ij = [j > i]``,
     ``D_ij = [j > i] (t_j − t_{i+1})`` and ``c_i = t_T − t_{i+1}`` (``t`` as in
     :func:`_integration_matrices`).  The transpose of the forward closed form:
-    small matmuls instead of reversed cumulative sums.
+    small matmuls instead of reversed cumulative sums; the block matrix maps the
+    stacked ``(g, h)`` to the stacked ``(U g, D g + U h)``.
     """
     T = dt.shape[0]
-    t = jnp.concatenate([jnp.zeros(1, dt.dtype), jnp.cumsum(dt)])
+    t = _node_times(dt)
     after = jnp.arange(T)[None, :] > jnp.arange(T)[:, None]  # j > i
+    up = after.astype(dt.dtype)
     dn = jnp.where(after, t[None, :-1] - t[1:, None], 0.0)
-    return after.astype(dt.dtype), dn, t[-1] - t[1:]
+    return jnp.block([[up, jnp.zeros_like(up)], [dn, up]]), t[-1] - t[1:]
 
 
 def _rollout(V, problem: Problem):
@@ -612,13 +619,12 @@ def _derivatives(z, lam, problem, lay) -> _Derivatives:
     n_th, n_w = A[:, 3:6, :], A[:, 9:12, :]  # (T, 3, 12)
     terminal = 2 * problem.QT * (X[-1] - problem.xd[-1])
 
-    up, dn, c_last = _costate_matrices(dt)
+    k_back, c_last = _costate_matrices(dt)
 
     def backward(g_pos, g_vel, last_pos, last_vel):
         """``λ_{i+1}`` (i = 0..T−1) of ``λ_i = g_i + A0_iᵀ λ_{i+1}`` for one pair of (angle, rate) rows."""
         g = jnp.concatenate([g_pos, g_vel], axis=0).reshape(2 * T, -1)
-        out = (jnp.concatenate([jnp.concatenate([up, jnp.zeros_like(up)], axis=1),
-                                jnp.concatenate([dn, up], axis=1)], axis=0) @ g).reshape((2,) + g_pos.shape)
+        out = (k_back @ g).reshape((2,) + g_pos.shape)
         cb = c_last.reshape((-1,) + (1,) * (g_pos.ndim - 1))
         return last_pos[None] + out[0], last_vel[None] + cb * last_pos[None] + out[1]
 
