@@ -788,11 +788,14 @@ def _factor(der: _Derivatives, s, lam, var_mask, prox, differentiable: bool = Fa
         Gauss–Newton matrix itself, for the caller to factorise if needed.
     """
     pad = jnp.diag(jnp.where(var_mask, 0.0, 1.0))  # padding variables: unit diagonal
-    barrier = _barrier(der.jac_g, lam / s, var_mask.shape[0])
-    base = der.hess_gn + pad + barrier
+    base = der.hess_gn + pad
     # A relative 1e-10 on the diagonal keeps the θ = 0 matrix regular in directions
-    # the cost ignores (the R = 0 cases of Table III).
+    # the cost ignores (the R = 0 cases of Table III).  Relative to the cost curvature,
+    # before the barrier: on an active row λ/s grows as 1/μ, and 1e-10 of the barrier
+    # block's diagonal would be a shift of order one in the directions tangent to the
+    # active set, which bends every Newton direction there and every gradient.
     base = base + 1e-10 * jnp.diag(jnp.abs(jnp.diag(base)) + 1.0)
+    base = base + _barrier(der.jac_g, lam / s, var_mask.shape[0])
     h_dyn = der.hess_l - der.hess_gn
     damping = _GN_DAMPING * jnp.diag(var_mask.astype(base.dtype))
     prox = jnp.diag(prox)
@@ -1037,31 +1040,81 @@ def _fwd(options, z0, problem, lay):
     return state, (state, problem, lay)
 
 
+# The adjoint's barrier weights λ/s are capped at this multiple of the largest cost
+# curvature per unit row norm: on an active row λ/s grows as λ²/μ (1e17 at μ = 1e-10),
+# and added to ∇²L it would round the cost curvature to nothing.  The capped matrix is
+# only a preconditioner: the refinement steps below solve the uncapped system, each
+# shrinking the error by about n / cap.
+_ADJOINT_CAP = 1e6
+_ADJOINT_REFINEMENTS = 4
+
+
+class _Adjoint(NamedTuple):
+    w: jnp.ndarray  # (n,) adjoint of the free variables
+    y: jnp.ndarray  # (m,) adjoint of the inequality multipliers
+
+
+def _adjoint(der: _Derivatives, s, lam, var_mask, rhs) -> _Adjoint:
+    """Solve the linearised KKT system ``[[∇²L, J_gᵀ], [J_g, −diag(s/λ)]] (w, y) = (rhs, 0)``.
+
+    It is the derivative of the conditions ``∇L = 0``, ``g + s = 0``, ``sλ = μ``
+    at the solution (``dλ = (λ/s)(J_g dz + ∂g)``); eliminating ``y`` gives the
+    Newton matrix ``∇²L + J_gᵀ diag(λ/s) J_g``, whose active rows are far too
+    stiff to factorise with the cost curvature beside them.  So the matrix is
+    factorised with λ/s capped (``_ADJOINT_CAP``) and the two-block system is
+    solved by iterative refinement, its residual evaluated in factored form
+    (``J_gᵀ y``, ``J_g w − (s/λ) y``: no stiff sums).
+    """
+    jac = der.jac_g
+    D = lam / s
+    E = jnp.where(lam > 0, s / jnp.where(lam > 0, lam, 1.0), 0.0)  # 1/D; rows with λ = 0 keep y = 0
+    curvature = jnp.maximum(1.0, jnp.max(jnp.abs(jnp.diag(der.hess_gn))))
+    rows = jnp.sum(jac**2, axis=1)
+    d_cap = jnp.minimum(D, _ADJOINT_CAP * curvature / jnp.where(rows > 0, rows, 1.0))
+    pad = jnp.diag(jnp.where(var_mask, 0.0, 1.0))
+    factor = _linalg.factor(der.hess_l + pad + _barrier(jac, d_cap, var_mask.shape[0]))
+
+    def precondition(r_w, r_y):  # [[∇²L, Jᵀ], [J, −1/d_cap]]⁻¹ (r_w, r_y)
+        w = _linalg.solve(factor, r_w + jac.T @ (d_cap * r_y))
+        return _Adjoint(w=w, y=d_cap * (jac @ w - r_y))
+
+    x = precondition(rhs, jnp.zeros_like(s))
+    for _ in range(_ADJOINT_REFINEMENTS):
+        r_w = rhs - der.hess_l @ x.w - jac.T @ x.y - pad @ x.w
+        r_y = -(jac @ x.w - E * x.y)
+        dx = precondition(r_w, r_y)
+        x = _Adjoint(w=x.w + dx.w, y=x.y + dx.y)
+    return x
+
+
 def _bwd(options, res, cot):
+    """Cotangent of the problem data: ``−(∂θ∇L)ᵀ w − (∂θ g)ᵀ y`` with ``(w, y)`` of :func:`_adjoint`.
+
+    Zero where the solve did not converge (its status says so) or the KKT
+    matrix is singular there: a batch's gradient is never NaN.
+    """
     state, problem, lay = res
     z, s, lam = state.z, state.s, state.lam
     var_mask, _ = _masks(lay)
     der = _derivatives(z, lam, problem, lay)
     # The KKT matrix itself: the proximal term only steers iterates (an R = 0 problem
     # has no unique solution to differentiate).
-    (f_exact, _), _ = _factor(der, s, lam, var_mask, jnp.zeros_like(z))
-    w = _linalg.solve(f_exact, jnp.where(var_mask, cot.z, 0.0))
-    D = lam / s
-    jac_g = der.jac_g
+    adj = _adjoint(der, s, lam, var_mask, jnp.where(var_mask, cot.z, 0.0))
     S = lay.slot_stage.shape[0]
 
-    # dz/dθ = −M⁻¹ ∂θ[∇_z L(z*, λ*; θ) + J_gᵀ D g(z*; θ)] with J_g, D frozen at the solution.
-    def residual(prob):
+    def conditions(prob):
         def lagrangian(zz):
             return _cost(zz, prob, lay) + jnp.dot(lam[: 4 * S], _friction(zz, prob, lay)) + jnp.dot(
                 lam[4 * S:], _reach(zz, prob, lay))
 
-        return jax.grad(lagrangian)(z) + jac_g.T @ (D * _constraints(z, prob, lay))
+        return jax.grad(lagrangian)(z), _constraints(z, prob, lay)
 
-    _, vjp = jax.vjp(residual, problem)
-    (p_bar,) = vjp(-w)
+    _, vjp = jax.vjp(conditions, problem)
+    (p_bar,) = vjp((-adj.w, -adj.y))
+    usable = (state.status == Status.SUCCESS) & jnp.all(jnp.isfinite(adj.w)) & jnp.all(jnp.isfinite(adj.y))
     p_bar = jax.tree_util.tree_map(
-        lambda x, t: None if x is None else (x if jnp.issubdtype(t.dtype, jnp.inexact) else None),
+        lambda x, t: None if x is None else (jnp.where(usable, x, jnp.zeros_like(x))
+                                             if jnp.issubdtype(t.dtype, jnp.inexact) else None),
         p_bar, problem, is_leaf=lambda x: x is None)
     return None, p_bar, None
 
@@ -1094,6 +1147,14 @@ def solve(problem: Problem, options: SolverOptions = SolverOptions(), init: Gues
         state = _run(z0, problem, lay, options)
     else:
         state = _solve_implicit(options, z0, problem, lay)
+        # A solve that did not converge has no solution map to differentiate: its
+        # cotangent is zero (the status flags it), also along the paths that bypass z*
+        # (the rollout from x̂_0, the objective), so a batch's gradient is never NaN
+        # and never half of a derivative.
+        converged = (state.status == Status.SUCCESS) & ~lay.overflow
+        problem = jax.tree_util.tree_map(
+            lambda a: jnp.where(converged, a, lax.stop_gradient(a)) if jnp.issubdtype(a.dtype, jnp.inexact) else a,
+            problem)
     X, U = _decode(state.z, problem, lay)
     S = lay.slot_stage.shape[0]
     lam_f = jnp.zeros((T, 4, 4), X.dtype).at[lay.slot_stage, lay.slot_foot].add(
@@ -1164,6 +1225,7 @@ def solve_problem(problem: Problem, options: SolverOptions | None = None, init: 
         ValueError: for malformed problems (wrong shapes, NaN data) or a bad ``chunk``.
     """
     _validate_problem(problem)
+    _validate_guess(init, problem)
     options = SolverOptions() if options is None else options
     if options.max_slots is None or options.max_footholds is None:
         slots, holds = required_sizes(problem)
@@ -1200,3 +1262,27 @@ def _validate_problem(problem: Problem) -> None:
             raise ValueError(f"problem.{name} must be finite (got NaN or inf)")
     if np.any(dt < 0):
         raise ValueError("problem.dt must be non-negative")
+
+
+def _validate_guess(init: Guess | None, problem: Problem) -> None:
+    """An initial guess must match the problem's stages and batch axes and be finite.
+
+    Inside the compiled solver a short ``X`` would be read with clamped
+    gathers (silently wrong footholds) and a NaN would surface only as
+    ``NONFINITE`` with a NaN solution: both are refused here.
+    """
+    if init is None:
+        return
+    if not isinstance(init, Guess):
+        raise ValueError(f"init must be a jaxmpc.Guess or None, got {type(init).__name__}")
+    dt = np.asarray(problem.dt)
+    T, batch = dt.shape[-1], dt.shape[:-1]
+    for name, shape in (("X", (T + 1, 12)), ("U", (T, 24))):
+        value = np.asarray(getattr(init, name))
+        if value.shape != batch + shape:
+            raise ValueError(f"init.{name} must have shape {batch + shape} (the problem has {T} stages), "
+                             f"got {value.shape}")
+        if value.dtype.kind not in "fiu":
+            raise ValueError(f"init.{name} must be real-valued, got dtype {value.dtype}")
+        if not np.all(np.isfinite(value)):
+            raise ValueError(f"init.{name} must be finite (got NaN or inf)")

@@ -1,0 +1,122 @@
+"""Solution gradients of the solver (implicit differentiation at the solution) against central differences.
+
+The gradient of the optimal *objective* is easy to get right (envelope
+theorem); the gradient of the *solution* is not, where inequalities are
+active: there the adjoint system carries barrier weights λ/s ~ λ²/μ.  So
+every problem here has active friction (24) and reach (23) rows, counted by
+multiplier, and the functional is a random linear one of the whole (X*, U*).
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmpc
+from jaxmpc import _solver as sv
+
+# The issue's bound at tolerance 1e-9.  Measured: worst relative error 2e-6 over these
+# problems and directions, about the disagreement of central differences at steps
+# 1e-5 and 1e-4 (each re-solve stops within the tolerance, not at the exact optimum).
+GRAD_RTOL = 1e-4
+TOL = 1e-9
+# Relative step of the central differences (direction scaled by |parameter|).
+FD_STEP = 1e-5
+# Active: multiplier above this, per newton of f_s (friction) or per metre (reach).
+ACTIVE = 1e-3
+
+OPTIONS = sv.SolverOptions(max_slots=24, max_footholds=8, tol_violation=TOL, tol_stationarity=TOL,
+                           tol_complementarity=TOL, max_iterations=80)
+
+# (gait, speed, yaw rate, seed): each has active friction and active reach rows at its optimum.
+ACTIVE_PROBLEMS = [("trot", 2.0, 0.5, 3), ("bound", 1.5, -0.5, 4), ("pace", 0.5, 1.0, 6), ("pronk", 2.0, 0.0, 9)]
+# Problem data the docs say gradients flow to, besides the weights and the state.
+MODEL_FIELDS = ("dt", "mu", "lmax", "inertia", "mass")
+# A problem that converges well within CAP iterations and one that does not (6 and 23 at TOL).
+FAST, SLOW, CAP = ("pace", 1.0, 0.0, 9), ("bound", 0.5, 1.0, 6), 12
+
+
+def _functional(problem, c_x, c_u, options=OPTIONS):
+    sol = sv.solve(problem, options)
+    return jnp.sum(c_x * sol.X) + jnp.sum(c_u * sol.U)
+
+
+@pytest.fixture(scope="module")
+def compiled():
+    value = jax.jit(_functional)
+    grad = jax.jit(jax.grad(_functional, allow_int=True))
+    solve = jax.jit(lambda p: sv.solve(p, OPTIONS))
+    return value, grad, solve
+
+
+def _directional_check(compiled, problem, fields, rng):
+    """Implicit ⟨∇, v⟩ against a central difference along a random v over ``fields``; returns errors."""
+    value, grad, _ = compiled
+    T = problem.dt.shape[0]
+    c_x = jnp.asarray(rng.normal(size=(T + 1, 12))) * 0.01
+    c_u = jnp.asarray(rng.normal(size=(T, 24))) * 0.01
+    g = grad(problem, c_x, c_u)
+    errors = {}
+    for name in fields:
+        a = jnp.asarray(getattr(problem, name))
+        floor = 1e-2 if name == "x0" else 0.0  # x0 has zero entries whose perturbation matters
+        v = jnp.asarray(rng.normal(size=a.shape)) * (jnp.abs(a) + floor)
+        plus = problem._replace(**{name: a + FD_STEP * v})
+        minus = problem._replace(**{name: a - FD_STEP * v})
+        fd = (float(value(plus, c_x, c_u)) - float(value(minus, c_x, c_u))) / (2 * FD_STEP)
+        implicit = float(jnp.sum(getattr(g, name) * v))
+        errors[name] = (implicit, fd)
+    return errors
+
+
+@pytest.mark.parametrize("case", ACTIVE_PROBLEMS, ids=[c[0] for c in ACTIVE_PROBLEMS])
+def test_solution_gradient_with_active_constraints(case, compiled):
+    """d(cᵀ(X*, U*))/d(Q, R, x0) equals central differences of re-solves where (23) and (24) are active."""
+    gait, speed, yaw, seed = case
+    p = jaxmpc.scenario_problem(gait, speed, yaw, seed=seed)
+    sol = compiled[2](p)
+    assert int(sol.status) == sv.Status.SUCCESS
+    assert int(jnp.sum(sol.friction_multiplier > ACTIVE)) >= 1, "no active friction row"
+    assert int(jnp.sum(sol.reach_multiplier > ACTIVE)) >= 1, "no active reach row"
+    rng = np.random.default_rng(seed)
+    for name, (implicit, fd) in _directional_check(compiled, p, ("Q", "R", "x0"), rng).items():
+        assert implicit == pytest.approx(fd, rel=GRAD_RTOL), (gait, name, implicit, fd)
+
+
+def test_solution_gradient_in_model_data(compiled):
+    """Gradients w.r.t. step sizes, friction coefficient, leg length, inertia and mass, with active rows."""
+    gait, speed, yaw, seed = ACTIVE_PROBLEMS[1]
+    p = jaxmpc.scenario_problem(gait, speed, yaw, seed=seed)
+    rng = np.random.default_rng(100)
+    for name, (implicit, fd) in _directional_check(compiled, p, MODEL_FIELDS, rng).items():
+        assert implicit == pytest.approx(fd, rel=GRAD_RTOL), (name, implicit, fd)
+
+
+def test_gradient_of_unconverged_solve_is_zero_and_flagged(compiled):
+    """In a vmapped batch, a member stopped at the iteration cap reports MAX_ITERATIONS and pulls back a
+    zero gradient (through z* and through the rollout alike); the converged member keeps its own; no NaN."""
+    capped = dataclasses.replace(OPTIONS, max_iterations=CAP)
+    fast, slow = (jaxmpc.scenario_problem(g, v, w, seed=s) for g, v, w, s in (FAST, SLOW))
+    batch = jax.tree_util.tree_map(lambda a, b: None if a is None else jnp.stack([a, b]), fast, slow,
+                                   is_leaf=lambda a: a is None)
+    T = fast.dt.shape[0]
+    c_x, c_u = jnp.full((T + 1, 12), 0.01), jnp.full((T, 24), 0.01)
+
+    def batch_value(q):
+        def member(qi):
+            sol = sv.solve(qi, capped)
+            return jnp.sum(c_x * sol.X) + jnp.sum(c_u * sol.U), sol.status
+        values, status = jax.vmap(member)(q)
+        return jnp.sum(values), status
+
+    g_batch, status = jax.jit(jax.grad(batch_value, allow_int=True, has_aux=True))(batch)
+    assert [int(k) for k in status] == [sv.Status.SUCCESS, sv.Status.MAX_ITERATIONS]
+    g_fast = compiled[1](fast, c_x, c_u)  # the fast member converges before the cap: same iterates
+    for name in ("Q", "R", "x0", "dt", "mu"):
+        got = np.asarray(getattr(g_batch, name))
+        assert np.all(np.isfinite(got)), name
+        assert np.any(got[0] != 0.0), name
+        np.testing.assert_allclose(got[0], np.asarray(getattr(g_fast, name)), rtol=1e-8, atol=1e-14)
+        np.testing.assert_array_equal(got[1], 0.0)
