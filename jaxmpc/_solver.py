@@ -32,7 +32,9 @@ an Armijo test on the barrier objective).  Interior point rather than
 augmented Lagrangian: the iteration count barely depends on how many
 friction/reach constraints are active, which keeps a batch in step (a vmapped
 loop runs as long as its slowest member); exact Hessian rather than
-Gauss–Newton: 4–7 iterations instead of 10–25 on these problems.
+Gauss–Newton: quadratic rather than linear convergence near the solution, where
+the costate-weighted dynamics curvature is not small (iteration counts per
+gait: ``benchmarks/RESULTS.md``).
 
 **Batching.**  The loop is a ``lax.while_loop`` bounded by
 ``max_iterations`` whose updates are masked by a per-problem ``done`` flag:
@@ -733,11 +735,9 @@ def _barrier(jac_g, D, n):
 
 
 # Levenberg–Marquardt damping of the Gauss–Newton matrix, δ = 1 in the scaled variables
-# (forces / f_s, footholds in m): negligible against the cost curvature (diagonal
-# 1e2–1e6) except along directions the cost barely sees.  With R = 0 (Table III cases
-# A–C) those made the Gauss–Newton step huge and every step ≈ 0 (30 R = 0 trots per
-# case: converged 17/16/22 without it, 23/24/25 with it; with R ≠ 0, 64 problems per
-# gait: mean iterations 10.09 → 9.97 over five gaits).
+# (forces / f_s, footholds in m): negligible against the cost curvature except along
+# directions the cost barely sees.  With R = 0 (Table III cases A–C) those made the
+# Gauss–Newton step huge and every accepted step ≈ 0.
 _GN_DAMPING = 1.0
 # Proximal weight of the exact-Hessian matrix where the input regularisation R of (11)
 # is zero (Table III cases A–C): there the cost is flat along internal forces (a
@@ -964,8 +964,8 @@ def _step(state: _State, problem: Problem, lay: Layout, options: SolverOptions, 
             return ((jnp.zeros_like(z), jnp.zeros_like(s), jnp.zeros_like(lam), zero, zero, zero),
                     jnp.zeros((), jnp.int32))
 
-        # Where ∇²L is not positive definite (about 40 % of the iterations of a perturbed
-        # trot, the first ones), no exact direction.  The exact-Hessian matrix can also be
+        # Where ∇²L is not positive definite (typically the first iterations of a
+        # perturbed problem), no exact direction.  The exact-Hessian matrix can also be
         # positive definite only thanks to the barrier term; its direction then runs into
         # the bounds (fraction-to-boundary step ≈ 0) or is cut by the line search.  Then
         # the damped Gauss–Newton direction is taken where its accepted step is longer.
@@ -1178,8 +1178,8 @@ def batch_chunk(chunk, batch_size: int) -> int:
     CPU the problems are small, XLA runs batched small operations at a low
     fraction of peak, and a vmapped ``while_loop`` runs every member for as
     many iterations as its slowest one; one member at a time (``lax.map``)
-    lets each stop at its own iteration count, which measured ~3× the
-    throughput of full vmap at batch 64 (``benchmarks/solve.py``).  On a
+    lets each stop at its own iteration count, which is the faster of the two
+    on the CPU today (``benchmarks/RESULTS.md``, solver benchmark §(b)).  On a
     GPU the batch is the parallelism, so it is vmapped whole.
     """
     if chunk == "auto":

@@ -120,3 +120,21 @@ def test_gradient_of_unconverged_solve_is_zero_and_flagged(compiled):
         assert np.any(got[0] != 0.0), name
         np.testing.assert_allclose(got[0], np.asarray(getattr(g_fast, name)), rtol=1e-8, atol=1e-14)
         np.testing.assert_array_equal(got[1], 0.0)
+
+
+# Bound problems whose active rows are stiffest (friction and reach active, up to 23
+# iterations at TOL).  Measured at TOL: 7–23 iterations, all converged; before the
+# Newton matrix's regularisation was made relative to the cost curvature alone, 7 of
+# these 8 stopped at the 80-iteration cap at 1e-9 (stationarity up to 2.7e-5).
+STIFF_BOUNDS = [(1.0, 0.0, 9), (2.0, 0.0, 9), (2.0, 0.5, 3), (1.5, -0.5, 4), (0.5, 1.0, 6), (1.0, 0.3, 1),
+                (2.0, 0.0, 2), (1.0, 0.0, 5)]
+STIFF_MAX_ITERATIONS = 30
+
+
+def test_tight_tolerance_converges_with_active_rows(compiled):
+    """At tolerance 1e-9 the Newton directions stay exact on active rows: every stiff bound converges."""
+    for speed, yaw, seed in STIFF_BOUNDS:
+        sol = compiled[2](jaxmpc.scenario_problem("bound", speed, yaw, seed=seed))
+        assert int(sol.status) == sv.Status.SUCCESS, (speed, yaw, seed, int(sol.iterations))
+        assert int(sol.iterations) <= STIFF_MAX_ITERATIONS
+        assert float(sol.stationarity) <= TOL
