@@ -1,17 +1,21 @@
 """Machine and library description, and a matmul estimate of floating-point peak.
 
-Every benchmark prints these (SPEC §11): CPU model and cores, thread settings,
-library versions, JAX backend and whether float64 is enabled.
+Every benchmark prints these (SPEC §11): the git commit of the tree that ran
+(``git describe --always --dirty``) and the date and time of the run, CPU model
+and cores, thread settings, library versions, JAX backend and whether float64
+is enabled.
 """
 
 from __future__ import annotations
 
 import os
+import pathlib
 import platform
+import subprocess
 import sys
 import time
 
-__all__ = ["machine_info", "peak_gflops"]
+__all__ = ["git_commit", "machine_info", "machine_table", "peak_gflops", "write_section"]
 
 
 def _cpu_model() -> str:
@@ -48,6 +52,17 @@ def _mem_total_gib() -> float | None:
     return None
 
 
+def git_commit() -> str:
+    """``git describe --always --dirty`` of the repository holding this file (``unknown`` if git fails)."""
+    root = pathlib.Path(__file__).resolve().parents[1]
+    try:
+        out = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=root, capture_output=True, text=True,
+                             timeout=30, check=True)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
 def _version(module: str) -> str | None:
     try:
         mod = __import__(module)
@@ -60,7 +75,9 @@ def machine_info() -> dict:
     """Describe the machine, the thread settings and the library versions.
 
     Returns:
-        A flat dict of strings/numbers: ``cpu_model``, ``cpu_flags``, ``cores``
+        A flat dict of strings/numbers: ``git_commit`` (``git describe --always
+        --dirty``), ``date`` (local date and time of the call), ``script`` (the
+        command run), ``cpu_model``, ``cpu_flags``, ``cores``
         (logical CPUs), ``cores_usable`` (this process's affinity), ``mem_gib``,
         ``load_avg``, ``python``, ``platform``, versions of ``jax``, ``jaxlib``,
         ``numpy``, ``scipy``, ``casadi`` (``None`` if missing), ``jax_backend``,
@@ -69,6 +86,9 @@ def machine_info() -> dict:
     import jax
 
     info = {
+        "git_commit": git_commit(),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "script": " ".join([os.path.relpath(sys.argv[0]) if sys.argv and sys.argv[0] else "?"] + sys.argv[1:]),
         "cpu_model": _cpu_model(),
         "cpu_flags": " ".join(_cpu_flags()),
         "cores": os.cpu_count(),
@@ -89,6 +109,10 @@ def machine_info() -> dict:
     info["jax_backend"] = jax.default_backend()
     info["jax_devices"] = ", ".join(str(d) for d in jax.devices())
     info["x64"] = bool(jax.config.jax_enable_x64)
+    try:
+        info["jax_compilation_cache_dir"] = jax.config.jax_compilation_cache_dir or None
+    except AttributeError:
+        info["jax_compilation_cache_dir"] = os.environ.get("JAX_COMPILATION_CACHE_DIR")
     for var in ("XLA_FLAGS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         info[var] = os.environ.get(var)
     return info

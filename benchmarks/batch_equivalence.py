@@ -73,7 +73,8 @@ def main(argv=None) -> int:
         print(f"member {k}: max |diff| {diffs[top]:.2e} ({top})", file=sys.stderr, flush=True)
     info = _machine.machine_info()
     lines = ["# Batch equals single: the closed loop under vmap", "",
-             f"Written by `benchmarks/batch_equivalence.py` on {started}. Do not edit by hand.", "",
+             f"Written by `{info['script']}` on {started}, commit `{info['git_commit']}` (git describe --always "
+             "--dirty). Do not edit by hand.", "",
              f"{args.batch} trot rollouts of {DURATION:g} s with different speeds and pushes (the closed-loop "
              f"benchmark's sweep) in one `simulate_batch(..., chunk=None)` call, the whole batch vmapped "
              f"({batch_s:.0f} s including compilation, "

@@ -14,8 +14,10 @@ start in 2–8 s — with ``log="summary"`` (what a sweep keeps), compiled first
 The solver's share: the same batch is run once more with the solver capped at
 0 iterations (one evaluation per solve, everything else unchanged); the
 difference, scaled by (iterations + 1) / iterations, is the solver's time.
-IPOPT in the same loop (the peer): the batch-1 rollout's problems solved by IPOPT (CasADi, tol 1e-6, case-D seed), plus the loop's
-non-solver time, gives IPOPT's robot-s/s on one core in the same run.
+IPOPT in the same loop (the peer): the batch-1 rollout's problems solved by IPOPT
+(CasADi, tol 1e-6, case-D seed), plus the loop's non-solver time, gives an
+estimate of IPOPT's robot-s/s on one process; ratios compare the same number of
+processes (two processes: IPOPT estimated as twice its one-process rate).
 """
 
 from __future__ import annotations
@@ -125,6 +127,7 @@ def measure_batch(batch: int, share: bool, chunk: int | None = 1) -> dict:
             n = int(np.shape(rollout.log.time)[1])
             res["_problems"] = [jax.tree_util.tree_map(lambda a, k=k: np.asarray(a[0, k]), problems) for k in range(n)]
             res["_running"] = np.asarray(rollout.log.running)[0]
+            res["_plans"] = (np.asarray(rollout.log.plan_X)[0], np.asarray(rollout.log.plan_U)[0])
     return res
 
 
@@ -163,22 +166,33 @@ def measure_two_processes(batch: int, repeats: int = 2, processes: int = 2) -> d
             "robot_s_per_s": batch * DURATION / per, "fallen": int(sum(fallen))}
 
 
-def ipopt_in_loop(problems, running, loop_s: float, solver_s: float) -> dict:
-    """IPOPT's robot-s/s if it replaced jaxmpc's solver in the batch-1 loop (same problems)."""
+def ipopt_in_loop(problems, running, loop_s: float, solver_s: float, plans=None) -> dict:
+    """IPOPT's robot-s/s if it replaced jaxmpc's solver in the batch-1 loop (same problems): an estimate,
+    jaxmpc's loop time less its solver time plus IPOPT's summed solve times.
+
+    Both solvers' solutions of these problems (jaxmpc's: the loop's logged plans) are scored by the same
+    external KKT check (``benchmarks/kkt.py``).
+    """
+    from benchmarks import kkt
     from benchmarks.peers import solve_ipopt
 
-    times, its, ok = [], [], 0
-    for p, run in zip(problems, running):
+    times, its, ok, ok_own, ok_jx = [], [], 0, 0, 0
+    for k, (p, run) in enumerate(zip(problems, running)):
         if not run:
             continue
         r = solve_ipopt(p)
         times.append(r.time_s)
         its.append(r.iterations)
-        ok += bool(r.success)
+        ok_own += bool(r.success)
+        ok += kkt.check(p, r.X, r.U).converged
+        if plans is not None:
+            ok_jx += kkt.check(p, plans[0][k], plans[1][k]).converged
     ipopt_s = float(np.sum(times))
     loop = loop_s - solver_s + ipopt_s
-    return {"solves": len(times), "converged": ok, "ipopt_s": ipopt_s, "iterations_mean": float(np.mean(its)),
-            "median_ms": 1e3 * float(np.median(times)), "loop_s": loop, "robot_s_per_s": DURATION / loop}
+    return {"solves": len(times), "converged": ok, "converged_own_flag": ok_own,
+            "jaxmpc_converged": ok_jx if plans is not None else None, "ipopt_s": ipopt_s,
+            "iterations_mean": float(np.mean(its)), "median_ms": 1e3 * float(np.median(times)), "loop_s": loop,
+            "robot_s_per_s": DURATION / loop}
 
 
 def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, started: str, total_s: float,
@@ -187,8 +201,9 @@ def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, sta
 
     lines = [
         "# jaxmpc closed-loop benchmark", "",
-        f"Written by `benchmarks/closed_loop.py{' --quick' if quick else ''}` on {started} (total {total_s:.0f} s). "
-        "Do not edit by hand.", "",
+        f"Written by `benchmarks/closed_loop.py{' --quick' if quick else ''}` on {started} (total {total_s:.0f} s), "
+        f"commit `{info.get('git_commit')}`. Do not edit by hand. Every ratio here is computed and printed by the "
+        "script.", "",
         f"Trot, {DURATION:g} s per rollout (40 solves), N = 2, K = 4, 1 ms RK4 truth steps, float64, seed D for "
         "every solve, speeds 0.5–1.5 m/s, one push of up to 10 N s per rollout (a Monte-Carlo push sweep), "
         "`log=\"summary\"`. Wall time of the compiled `simulate_batch` call (compile excluded, reported "
@@ -225,18 +240,33 @@ def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, sta
               "scan unchanged); the difference in wall time, scaled by (iterations + 1) / iterations, over the loop's "
               f"wall time. Not measured above batch {SHARE_MAX_BATCH}.", ""]
     if ipopt is not None:
+        jx_conv = ipopt.get("jaxmpc_converged")
         lines += ["## Peer in the same loop: IPOPT", "",
                   "The batch-1 rollout's problems solved by IPOPT through CasADi (exact Hessian, tol 1e-6, case-D "
-                  "seed, one core) in place of jaxmpc's solver; the loop's non-solver time is kept.", "",
-                  "| solver | solves | converged | iterations mean | solve ms median | loop s | robot-s/s | "
-                  "jaxmpc ÷ peer |", "| --- | --- | --- | --- | --- | --- | --- | --- |",
-                  f"| jaxmpc, batch 1 | {one['solves']} | {one['solves'] - one['failures']} | "
-                  f"{one['iterations_mean']:.2f} | — | {one['median_s']:.3f} | {one['robot_s_per_s']:.1f} | 1 |",
-                  f"| jaxmpc, {where} | | | | | | {best['robot_s_per_s']:.1f} | "
-                  f"{best['robot_s_per_s'] / ipopt['robot_s_per_s']:.1f} vs IPOPT |",
-                  f"| IPOPT | {ipopt['solves']} | {ipopt['converged']} | {ipopt['iterations_mean']:.2f} | "
-                  f"{ipopt['median_ms']:.2f} | {ipopt['loop_s']:.3f} | {ipopt['robot_s_per_s']:.1f} | "
-                  f"{one['robot_s_per_s'] / ipopt['robot_s_per_s']:.2f} (batch 1) |", ""]
+                  "seed, one process) in place of jaxmpc's solver. IPOPT's loop is not run: its loop time is an "
+                  "**estimate**, jaxmpc's batch-1 loop time less jaxmpc's solver time (the solver share above) "
+                  "plus IPOPT's summed solve times. Converged: the external KKT check (`benchmarks/kkt.py`), the "
+                  "same function for both solvers' solutions of these problems (jaxmpc's: the loop's logged "
+                  "plans). Each ratio compares the same number of processes.", "",
+                  "| solver | processes | solves | converged (KKT check) | iterations mean | solve ms median | "
+                  "loop s | robot-s/s | jaxmpc ÷ IPOPT, same processes |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+                  f"| jaxmpc, batch 1 (measured) | 1 | {one['solves']} | "
+                  f"{jx_conv if jx_conv is not None else '–'}/{ipopt['solves']} | "
+                  f"{one['iterations_mean']:.2f} | — | {one['median_s']:.3f} | {one['robot_s_per_s']:.1f} | "
+                  f"{one['robot_s_per_s'] / ipopt['robot_s_per_s']:.2f} |",
+                  f"| IPOPT, batch 1 (**estimate**: loop time from per-solve times) | 1 | {ipopt['solves']} | "
+                  f"{ipopt['converged']}/{ipopt['solves']} (IPOPT's own flag: {ipopt['converged_own_flag']}) | "
+                  f"{ipopt['iterations_mean']:.2f} | {ipopt['median_ms']:.2f} | {ipopt['loop_s']:.3f} | "
+                  f"{ipopt['robot_s_per_s']:.1f} | 1 |"]
+        if two is not None:
+            lines += [f"| jaxmpc, batch {two['batch']} on {two['processes']} pinned processes (measured) | "
+                      f"{two['processes']} | | | | | | {two['robot_s_per_s']:.1f} | "
+                      f"{two['robot_s_per_s'] / (two['processes'] * ipopt['robot_s_per_s']):.2f} |",
+                      f"| IPOPT on {two['processes']} processes (**estimate**: {two['processes']} × its one-process "
+                      f"rate, i.e. perfect scaling) | {two['processes']} | | | | | | "
+                      f"{two['processes'] * ipopt['robot_s_per_s']:.1f} | 1 |"]
+        lines.append("")
     return "\n".join(lines) + "\n"
 
 
@@ -271,12 +301,13 @@ def main(argv=None) -> int:
             + (f", solver share {100 * r['solver_share']:.0f} %" if "solver_share" in r else ""))
         if b == 1 and not args.no_ipopt and "_problems" in r:
             try:
-                ipopt = ipopt_in_loop(r["_problems"], r["_running"], r["median_s"], r["solver_s"])
+                ipopt = ipopt_in_loop(r["_problems"], r["_running"], r["median_s"], r["solver_s"], r.get("_plans"))
                 log(f"   IPOPT in the loop: {ipopt['robot_s_per_s']:.2f} robot-s/s")
             except ImportError as err:  # casadi is in the bench extra
                 log(f"   IPOPT skipped: {err}")
         r.pop("_problems", None)
         r.pop("_running", None)
+        r.pop("_plans", None)
         results.append(r)
     for b in [b for b in batches if 1 < b <= VMAP_MAX_BATCH]:  # the whole batch vmapped, for comparison
         log(f"== batch {b}, all rollouts vmapped")

@@ -30,7 +30,8 @@ Three peers:
 * :func:`solve_slsqp` — SciPy SLSQP (stand-in for the paper's fmincon) on the
   free variables only, with the redundant equality rows removed (the z-row of
   (25), and (22) at stage 0 for feet already down), JAX-jitted functions and
-  forward-mode Jacobians.
+  forward-mode Jacobians of the kept rows in the free columns only, compiled
+  once per problem structure and evaluated once per SciPy call.
 * :func:`solve_trust_constr` — SciPy ``trust-constr`` with the same reduced
   rows, sparse Jacobians and exact Hessians from ``jax.hessian``, finished by a
   Newton polish on the KKT system of the active set (``success`` means a
@@ -59,6 +60,7 @@ __all__ = [
     "PeerResult",
     "ipopt_solver",
     "ipopt_worker",
+    "ipopt_worker_repeats",
     "max_violation",
     "objective",
     "problem_arrays",
@@ -429,6 +431,38 @@ def _jax_functions():
     }
 
 
+@functools.lru_cache(maxsize=128)
+def _free_functions(T: int, free_b: bytes, eq_b: bytes, in_b: bytes):
+    """Jitted functions of the free variables ``z`` of one problem structure (compiled once per structure).
+
+    The Jacobians are forward-mode in the free columns only and of the kept
+    rows only, each computed once per SciPy call (no full-vector Jacobian
+    sliced afterwards).
+    """
+    import jax
+
+    free = np.frombuffer(free_b, dtype=np.int64)
+    eq_rows = np.frombuffer(eq_b, dtype=np.int64)
+    in_rows = np.frombuffer(in_b, dtype=np.int64)
+    fns = _jax_functions()
+
+    def w_of(z, base, scale):
+        return base.at[free].set(z * scale)
+
+    def cost(z, base, scale, data):
+        return fns["cost"](w_of(z, base, scale), data)
+
+    def eq(z, base, scale, data):
+        return fns["eq"](w_of(z, base, scale), data)[eq_rows]
+
+    def ineq(z, base, scale, data):
+        return fns["ineq"](w_of(z, base, scale), data)[in_rows]
+
+    jit = jax.jit
+    return {"cost": jit(cost), "grad": jit(jax.grad(cost)), "eq": jit(eq), "eq_jac": jit(jax.jacfwd(eq)),
+            "ineq": jit(ineq), "ineq_jac": jit(jax.jacfwd(ineq))}
+
+
 class _ScipyNLP:
     """The problem on its free variables ``z`` for SciPy (numpy in, numpy out).
 
@@ -476,6 +510,9 @@ class _ScipyNLP:
                                                     "footholds", "mass", "inertia", "gravity", "mu", "lmax")}
         self.data.update(active=jnp.asarray((d["dt"] > 0).astype(np.float64)), force_scale=jnp.asarray(self.fs))
         self.fns = _jax_functions()
+        self.zfns = _free_functions(T, self.free.astype(np.int64).tobytes(), self.eq_rows.astype(np.int64).tobytes(),
+                                    self.in_rows.astype(np.int64).tobytes())
+        self._zargs = (jnp.asarray(base), jnp.asarray(self.scale))
         X0, U0 = _guess(d, problem, guess)
         self.z0 = np.concatenate([X0.ravel(), U0.ravel()])[self.free] / self.scale
         self.cost_scale = 1.0
@@ -493,21 +530,24 @@ class _ScipyNLP:
     def _call(self, name, z, *extra):
         return np.asarray(self.fns[name](self.w(z), *extra, self.data))
 
+    def _zcall(self, name, z):
+        return np.asarray(self.zfns[name](np.asarray(z, np.float64), *self._zargs, self.data))
+
     def f(self, z):
-        return float(self._call("cost", z)) * self.cost_scale
+        return float(self._zcall("cost", z)) * self.cost_scale
 
     def grad(self, z):
-        return self._call("grad", z)[self.free] * self.scale * self.cost_scale
+        return self._zcall("grad", z) * self.cost_scale
 
     def hess(self, z):
         H = self._call("hess", z)[np.ix_(self.free, self.free)]
         return H * np.outer(self.scale, self.scale) * self.cost_scale
 
     def eq(self, z):
-        return self._call("eq", z)[self.eq_rows]
+        return self._zcall("eq", z)
 
     def eq_jac(self, z):
-        return self._call("eq_jac", z)[np.ix_(self.eq_rows, self.free)] * self.scale
+        return self._zcall("eq_jac", z)
 
     def eq_hess(self, z, v):
         vf = np.zeros(self.T * 16 + (self.T - 1) * 12 + 12)
@@ -515,10 +555,10 @@ class _ScipyNLP:
         return self._call("eq_hess", z, vf)[np.ix_(self.free, self.free)] * np.outer(self.scale, self.scale)
 
     def ineq(self, z):
-        return self._call("ineq", z)[self.in_rows]
+        return self._zcall("ineq", z)
 
     def ineq_jac(self, z):
-        return self._call("ineq_jac", z)[np.ix_(self.in_rows, self.free)] * self.scale
+        return self._zcall("ineq_jac", z)
 
     def ineq_hess(self, z, v):
         vf = np.zeros(self.T * 20)
@@ -687,11 +727,12 @@ def solve_trust_constr(problem, guess=None, *, tol: float = 1e-8, maxiter: int =
 # ---------------------------------------------------------------------------
 
 
-def ipopt_worker(core: int | None, problems: list[dict], conn, tol: float = 1e-6) -> None:
+def ipopt_worker(core: int | None, problems: list[dict], conn, tol: float = 1e-6, repeats: int = 1) -> None:
     """Solve ``problems`` (dicts of numpy fields) with IPOPT in this process, pinned to ``core``.
 
-    Builds (and warms) the NLPs first, waits for ``"go"`` on ``conn``, then sends
-    ``(wall_s, [(objective, iterations, success, time_s), ...])``.
+    Builds (and warms) the NLPs first, waits for ``"go"`` on ``conn``, solves
+    the list ``repeats`` times, then sends ``(wall_s of all passes,
+    [(objective, iterations, success, time_s, X, U), ...])`` (rows of the last pass).
     """
     import os
 
@@ -703,9 +744,15 @@ def ipopt_worker(core: int | None, problems: list[dict], conn, tol: float = 1e-6
     conn.send("ready")
     conn.recv()
     t0 = time.perf_counter()
-    rows = []
-    for p in problems:
-        r = solve_ipopt(p, tol=tol)
-        rows.append((r.objective, r.iterations, r.success, r.time_s))
+    for _ in range(max(1, repeats)):
+        rows = []
+        for p in problems:
+            r = solve_ipopt(p, tol=tol)
+            rows.append((r.objective, r.iterations, r.success, r.time_s, r.X, r.U))
     conn.send((time.perf_counter() - t0, rows))
     conn.close()
+
+
+def ipopt_worker_repeats(core: int | None, problems: list[dict], repeats: int, conn) -> None:
+    """:func:`ipopt_worker` with ``repeats`` passes (argument order of ``benchmarks.solve.run_pinned``)."""
+    ipopt_worker(core, problems, conn, repeats=repeats)

@@ -13,7 +13,8 @@ a. single-solve latency of ``jaxmpc._solver.solve`` (jitted, one problem per
 b. batched throughput (``lax.map``, chunked and whole-batch ``vmap``, two processes);
 c. float32 (a subprocess with x64 off) beside float64;
 d. IPOPT (one process; two processes pinned one per core) and SLSQP on the
-   same problems, objectives and speed compared;
+   same problems, objectives and speed compared (jaxmpc and IPOPT on two pinned
+   processes each, on the same problems: (b));
 e. convergence over perturbed problems of five gaits, objectives against IPOPT;
 f. cost per iteration against the horizon N;
 g. the seeds of Table III (cases A–D) on the trot;
@@ -54,8 +55,15 @@ if str(ROOT) not in sys.path:
 
 LATENCY_CONFIGS = [("trot", 2, 4), ("bound", 2, 4), ("rotary_gallop", 3, 4)]
 STUDY_GAITS = ["trot", "bound", "pace", "pronk", "rotary_gallop"]
-VIOL_TOL = 1e-6  # converged: violation and stationarity at most this (SI units / scaled)
+# Converged, everywhere in this script: the external KKT check of benchmarks/kkt.py (violation ≤ VIOL_TOL in SI
+# units and scaled full-NLP stationarity ≤ STAT_TOL), applied identically to jaxmpc's and IPOPT's solutions.
+VIOL_TOL = 1e-6
 STAT_TOL = 1e-6
+CONVERGED_MEANING = (f"passes the external KKT check (`benchmarks/kkt.py`, the same function for every solver): "
+                     f"max violation of the full NLP ≤ {VIOL_TOL:g} (SI units) and its stationarity ≤ {STAT_TOL:g} "
+                     "(least-squares multipliers, free for equalities and ≥ 0 for inequalities within 1e-4 of "
+                     "their bound; ‖∇L‖∞ ÷ max(1, ‖∇f‖∞, ‖∇f(case-D seed)‖∞ / 100)); solver statuses are "
+                     "reported separately")
 AGREE_RTOL = 1e-5  # objective agreement target with IPOPT
 
 
@@ -82,6 +90,8 @@ FULL = Sizes(latency_n=120, slsqp_n=30, batches=(1, 16, 64, 256, 1024, 4096), po
 QUICK = Sizes(latency_n=100, slsqp_n=5, batches=(1, 16, 64, 256), pool=256, repeats=3,
               study_n=30, horizon_n=10, horizons=(2, 3, 4, 5, 6), cases_n=20, float32_n=30,
               float32_batches=(1, 64), peak_n=2048, section_timeout=1800.0)
+TINY = Sizes(latency_n=3, slsqp_n=2, batches=(1, 4), pool=4, repeats=1, study_n=4, horizon_n=2, horizons=(2,),
+             cases_n=2, float32_n=2, float32_batches=(2,), peak_n=256, section_timeout=900.0)  # smoke test only
 
 
 # ---------------------------------------------------------------------------
@@ -263,8 +273,22 @@ def solve_jit():
     return _SOLVE_JIT
 
 
+def _fresh_solve_jit():
+    """A new jit of ``solve`` around a new function object: its lowering and compilation hit no in-memory cache."""
+    jax, _, _, S = _jax()
+
+    def fresh(problem, options=None, init=None):
+        return S.solve(problem, options=options, init=init)
+
+    return jax.jit(fresh, static_argnames=("options",))
+
+
 def compile_single(problem, options, init):
-    """Lower and compile the single-problem solve; returns (compile_s, flops estimate or None)."""
+    """Lower and compile the single-problem solve on a fresh function (a real compile, never an
+    in-memory cache hit; the persistent cache, if configured, is noted in the report); later
+    ``timed_solve`` calls use that compiled function.  Returns (compile_s, flops estimate or None)."""
+    global _SOLVE_JIT
+    _SOLVE_JIT = _fresh_solve_jit()
     t0 = time.perf_counter()
     lowered = solve_jit().lower(problem, options=options, init=init)
     compiled = lowered.compile()
@@ -306,10 +330,25 @@ def status_name(code: int) -> str:
         return str(int(code))
 
 
-def solution_row(out) -> dict:
+def solution_row(out, problem) -> dict:
+    """One jaxmpc solve as a row; ``converged`` is the external KKT check (``kkt_*`` its figures)."""
+    from benchmarks import kkt
+
+    k = kkt.check(problem, np.asarray(out.X), np.asarray(out.U))
     return {"objective": float(out.objective), "iterations": int(out.iterations), "status": int(out.status),
             "violation": float(out.violation), "stationarity": float(out.stationarity),
-            "converged": bool(float(out.violation) <= VIOL_TOL and float(out.stationarity) <= STAT_TOL)}
+            "kkt_violation": k.violation, "kkt_stationarity": k.stationarity, "converged": k.converged}
+
+
+def kkt_converged(problems, Xs, Us) -> list[bool]:
+    """The external KKT check of each member (problems a list or a stacked batch)."""
+    from benchmarks import kkt
+
+    return [k.converged for k in kkt.check_many(problems, np.asarray(Xs), np.asarray(Us))]
+
+
+def ratio(a, b):
+    return a / b if a is not None and b not in (None, 0) else None
 
 
 def thread_count() -> int | None:
@@ -332,7 +371,7 @@ def ipopt_available() -> bool:
     return True
 
 
-def ipopt_sequential(problems, label, guesses=None):
+def ipopt_sequential(problems, label, guesses=None, keep_solutions=False):
     from benchmarks import peers
 
     dicts = [peers.problem_arrays(p) for p in problems]
@@ -341,13 +380,28 @@ def ipopt_sequential(problems, label, guesses=None):
     peers.solve_ipopt(dicts[0])
     rows = []
     prog = Progress(label, len(dicts))
+    sols = []
     for k, d in enumerate(dicts):
         r = peers.solve_ipopt(d, None if guesses is None else guesses[k])
         rows.append({"objective": r.objective, "iterations": r.iterations, "success": r.success,
                      "time_s": r.time_s, "ipopt_wall_s": r.solver_time_s, "violation": r.violation,
                      "message": r.message})
+        sols.append((r.X, r.U))
         prog.step()
+    _add_kkt(rows, problems, sols)
+    if keep_solutions:
+        for row, (X, U) in zip(rows, sols):
+            row["_X"], row["_U"] = X, U
     return rows
+
+
+def _add_kkt(rows, problems, sols) -> None:
+    """Score peer solutions with the external KKT check (after the clocks): ``converged`` per row."""
+    from benchmarks import kkt
+
+    for row, p, (X, U) in zip(rows, problems, sols):
+        k = kkt.check(p, X, U)
+        row.update(converged=k.converged, kkt_violation=k.violation, kkt_stationarity=k.stationarity)
 
 
 def usable_cores(processes: int) -> list[int]:
@@ -384,21 +438,32 @@ def run_pinned(target, worker_args, ready_timeout: float, what: str):
     return wall, results
 
 
-def ipopt_parallel(problems, label, processes: int = 2):
-    """IPOPT in ``processes`` spawned workers, each pinned to one core; returns (wall_s, rows)."""
+def ipopt_parallel(problems, label, processes: int = 2, repeats: int = 1):
+    """IPOPT in ``processes`` spawned workers, each pinned to one core (as ``run_pinned``/``usable_cores`` pin
+    jaxmpc's workers), member k to worker k mod processes; each worker solves its share ``repeats`` times.
+
+    Returns:
+        ``(wall_s per pass, worker walls per pass, rows)``; rows of the last pass, scored by the external
+        KKT check (``converged``).
+    """
     from benchmarks import peers
 
     cores = usable_cores(processes)
     processes = len(cores)
     dicts = [peers.problem_arrays(p) for p in problems]
     log(f"  [{label}] starting {processes} pinned IPOPT workers on cores {cores}")
-    wall, results = run_pinned(peers.ipopt_worker, [(cores[i], dicts[i::processes]) for i in range(processes)],
+    wall, results = run_pinned(peers.ipopt_worker_repeats,
+                               [(cores[i], dicts[i::processes], repeats) for i in range(processes)],
                                600, "IPOPT")
-    rows = [None] * len(dicts)
+    rows, sols = [None] * len(dicts), [None] * len(dicts)
     for i, (_, chunk_rows) in enumerate(results):
-        for j, (obj, it, ok, t) in enumerate(chunk_rows):
+        for j, (obj, it, ok, t, X, U) in enumerate(chunk_rows):
             rows[i + j * processes] = {"objective": obj, "iterations": it, "success": ok, "time_s": t}
-    return wall, [r[0] for r in results], rows
+            sols[i + j * processes] = (X, U)
+    _add_kkt(rows, problems, sols)
+    for row, (X, U) in zip(rows, sols):
+        row["_X"], row["_U"] = X, U  # for cross-starts; dropped before results are stored
+    return wall / repeats, [r[0] / repeats for r in results], rows
 
 
 # ---------------------------------------------------------------------------
@@ -422,16 +487,16 @@ def sec_latency(sz: Sizes, gait: str, N: int, K: int) -> dict:
     prog = Progress(f"latency {label} cold", len(problems))
     for p, g in zip(problems, inits):
         t, out = timed_solve(p, options, g)
-        cold.append(dict(solution_row(out), time_s=t))
+        cold.append(dict(solution_row(out, p), time_s=t))
         sols.append(out)
         prog.step()
     warm, cold_sim = [], []
     prog = Progress(f"latency {label} warm", len(problems))
     for out, ps in zip(sols, similar):
         t, o = timed_solve(ps, options, S.Guess(out.X, out.U))
-        warm.append(dict(solution_row(o), time_s=t))
+        warm.append(dict(solution_row(o, ps), time_s=t))
         t, o = timed_solve(ps, options, seed_init(ps))
-        cold_sim.append(dict(solution_row(o), time_s=t))
+        cold_sim.append(dict(solution_row(o, ps), time_s=t))
         prog.step()
     data = {"label": label, "gait": gait, "N": N, "K": K, "T": N * K, "n": len(problems),
             "slots": options.max_slots, "footholds": options.max_footholds, "compile_s": compile_s,
@@ -474,66 +539,88 @@ def _peers_block(problems, cold, label, sz: Sizes):
 
     data: dict = {}
     lines = [f"#### {label}\n"]
-    jx = stats([r["time_s"] for r in cold])
     if not ipopt_available():
         return f"#### {label}\n\ncasadi is not installed: IPOPT comparison skipped.\n\n", data
     ip = ipopt_sequential(problems, f"ipopt {label}")
     data["ipopt"] = ip
-    ip_t = stats([r["time_s"] for r in ip])
-    ip_w = stats([r["ipopt_wall_s"] for r in ip])
-    ip_it = stats([r["iterations"] for r in ip])
     try:
         wall2, walls2, rows2 = ipopt_parallel(problems, f"ipopt2 {label}")
+        for r in rows2:
+            r.pop("_X", None), r.pop("_U", None)
         data["ipopt2"] = {"wall_s": wall2, "worker_wall_s": walls2}
     except Exception:  # noqa: BLE001
         wall2, rows2 = None, None
         lines.append(f"Two-process IPOPT failed: `{traceback.format_exc().splitlines()[-1]}`\n")
     # SLSQP on a subset
     m = min(sz.slsqp_n, len(problems))
-    sl = []
+    sl, sl_sols = [], []
     prog = Progress(f"slsqp {label}", m)
     for p in problems[:m]:
         r = peers.solve_slsqp(p)
         sl.append({"objective": r.objective, "iterations": r.iterations, "success": r.success, "time_s": r.time_s,
                    "violation": r.violation})
+        sl_sols.append((r.X, r.U))
         prog.step()
+    _add_kkt(sl, problems[:m], sl_sols)
     data["slsqp"] = sl
-    sl_t = stats([r["time_s"] for r in sl])
     n = len(problems)
-    jx_thr = 1.0 / jx["median"] if jx["median"] else None
-    rows = [["jaxmpc (jit, 1 problem/call, both cores to XLA)", n, ms(jx["median"]), ms(jx["p90"]),
-             fmt(stats([r["iterations"] for r in cold])["mean"]), fmt(n / sum(r["time_s"] for r in cold)), "1"],
-            ["IPOPT, 1 process (solver call)", n, ms(ip_t["median"]), ms(ip_t["p90"]), fmt(ip_it["mean"]),
-             fmt(n / sum(r["time_s"] for r in ip)), fmt(ip_t["median"] / jx["median"])],
-            ["IPOPT, its own t_wall_total", n, ms(ip_w["median"]), ms(ip_w["p90"]), "", "", ""],
-            ["IPOPT, 2 processes pinned to one core each", n, "", "", "", fmt(n / wall2) if wall2 else "failed",
-             fmt(jx_thr / (n / wall2)) if wall2 and jx_thr else ""],
-            [f"SLSQP (first {m} problems)", m, ms(sl_t["median"]), ms(sl_t["p90"]),
-             fmt(stats([r["iterations"] for r in sl])["mean"]), fmt(m / sum(r["time_s"] for r in sl)) if sl else "",
-             fmt(sl_t["median"] / jx["median"]) if sl else ""]]
-    lines.append(table(["solver", "solves", "median ms", "p90 ms", "mean iters", "solves/s",
-                        "jaxmpc speed-up (median time ratio; 2-process row: throughput ratio)"], rows))
+
+    def rate(runs):  # throughput, one definition everywhere: solves ÷ their summed wall time
+        tot = sum(r["time_s"] for r in runs)
+        return len(runs) / tot if runs and tot > 0 else None
+
+    def med(runs):
+        return stats([r["time_s"] for r in runs])["median"]
+
+    def conv(runs):
+        return f"{sum(r['converged'] for r in runs)}/{len(runs)}"
+
+    jx, jx_m = cold, cold[:m]
+    jx_rate, ip_rate = rate(jx), rate(ip)
+    ip2_rate = n / wall2 if wall2 else None
+    jx_t, ip_t, sl_t = (stats([r["time_s"] for r in x]) for x in (jx, ip, sl))
+    ip_w = stats([r["ipopt_wall_s"] for r in ip])
+    rows = [["jaxmpc (jit, 1 problem/call; XLA may use both cores)", n, 1, ms(jx_t["median"]), ms(jx_t["p90"]),
+             fmt(stats([r["iterations"] for r in jx])["mean"]), fmt(jx_rate), conv(jx), "1", "1"],
+            ["IPOPT (solver call)", n, 1, ms(ip_t["median"]), ms(ip_t["p90"]),
+             fmt(stats([r["iterations"] for r in ip])["mean"]), fmt(ip_rate), conv(ip),
+             fmt(ratio(ip_t["median"], jx_t["median"])), fmt(ratio(jx_rate, ip_rate))],
+            ["IPOPT, its own t_wall_total", n, 1, ms(ip_w["median"]), ms(ip_w["p90"]), "", "", "", "", ""],
+            ["IPOPT, pinned one per core (jaxmpc's like-for-like two-process figure: (b))", n, 2, "", "", "",
+             fmt(ip2_rate) if wall2 else "failed",
+             conv(rows2) if rows2 else "", "", (fmt(ratio(jx_rate, ip2_rate)) + " (jaxmpc 1 process)") if ip2_rate else ""],
+            [f"SLSQP (first {m} problems; ratios against jaxmpc on the same {m})", m, 1, ms(sl_t["median"]),
+             ms(sl_t["p90"]), fmt(stats([r["iterations"] for r in sl])["mean"]), fmt(rate(sl)), conv(sl),
+             fmt(ratio(sl_t["median"], med(jx_m))) if sl else "", fmt(ratio(rate(jx_m), rate(sl))) if sl else ""]]
+    lines.append(table(["solver", "solves", "processes", "median ms", "p90 ms", "mean iters",
+                        "solves/s (solves ÷ summed solve time; 2 processes: solves ÷ wall)",
+                        "converged (KKT check)", "jaxmpc speed-up: median time ratio",
+                        "jaxmpc speed-up: solves/s ratio"], rows))
+    lines.append("\nSpeed-ups: the median-time column divides medians by medians, the solves/s column rates by "
+                 "rates, both rates defined as solves ÷ total wall time (a mean); no column mixes the two.\n")
     # objective agreement
-    both = [(c, i) for c, i in zip(cold, ip) if c["converged"] and i["success"]]
+    both = [(c, i) for c, i in zip(cold, ip) if c["converged"] and i["converged"]]
     rel = [rel_diff(c["objective"], i["objective"]) for c, i in both]
     agree = sum(abs(x) <= AGREE_RTOL for x in rel)
-    lower = sum(x < -AGREE_RTOL for x in rel)
-    higher = sum(x > AGREE_RTOL for x in rel)
-    ip_ok = sum(r["success"] for r in ip)
-    jx_ok = sum(r["converged"] for r in cold)
-    lines.append(f"\nObjectives: IPOPT converged on {ip_ok}/{n}, jaxmpc on {jx_ok}/{n}; where both did "
+    lower = [x for x in rel if x < -AGREE_RTOL]
+    higher = [x for x in rel if x > AGREE_RTOL]
+    lines.append(f"\nObjectives: IPOPT converged on {conv(ip)}, jaxmpc on {conv(cold)} (KKT check); where both did "
                  f"({len(both)}): |rel. diff| median {fmt(np.median(np.abs(rel)) if rel else None)}, max "
-                 f"{fmt(np.max(np.abs(rel)) if rel else None)}; agree to {AGREE_RTOL:g}: {agree}, "
-                 f"jaxmpc lower (another local minimum): {lower}, jaxmpc higher: {higher}.\n")
-    sl_rel = [rel_diff(s["objective"], i["objective"]) for s, i in zip(sl, ip) if s["success"] and i["success"]]
-    lines.append(f"SLSQP vs IPOPT: converged {sum(s['success'] for s in sl)}/{m}; |rel. diff| median "
+                 f"{fmt(np.max(np.abs(rel)) if rel else None)}; agree to {AGREE_RTOL:g}: {agree}; "
+                 f"jaxmpc lower: {len(lower)}; jaxmpc higher: {len(higher)}"
+                 + (f" (by at most {fmt(max(higher))} relative)" if higher else "") + ".\n")
+    sl_rel = [rel_diff(s_["objective"], i["objective"]) for s_, i in zip(sl, ip) if s_["converged"] and i["converged"]]
+    lines.append(f"SLSQP vs IPOPT: converged {conv(sl)} (KKT check); |rel. diff| median "
                  f"{fmt(np.median(np.abs(sl_rel)) if sl_rel else None)}, max "
                  f"{fmt(np.max(np.abs(sl_rel)) if sl_rel else None)}.\n")
     if rows2 is not None:
         d2 = [abs(rel_diff(a["objective"], b["objective"])) for a, b in zip(rows2, ip)]
         lines.append(f"Two-process IPOPT objectives equal the one-process ones to {fmt(max(d2))} (relative).\n")
-    data["summary"] = {"jaxmpc_median_s": jx["median"], "ipopt_median_s": ip_t["median"],
-                       "ipopt2_solves_per_s": n / wall2 if wall2 else None, "slsqp_median_s": sl_t["median"]}
+    data["summary"] = {"jaxmpc_median_s": jx_t["median"], "ipopt_median_s": ip_t["median"],
+                       "jaxmpc_solves_per_s": jx_rate, "ipopt_solves_per_s": ip_rate,
+                       "ipopt2_solves_per_s": ip2_rate, "slsqp_median_s": sl_t["median"]}
+    log(f"  [{label}] jaxmpc vs IPOPT (one process each): median time ratio "
+        f"{fmt(ratio(ip_t['median'], jx_t['median']))}, solves/s ratio {fmt(ratio(jx_rate, ip_rate))}")
     return "\n".join(lines) + "\n", data
 
 
@@ -556,7 +643,7 @@ def time_single_solves(problems, options, label: str):
     prog = Progress(label, len(problems))
     for p, g in zip(problems, inits):
         t, out = timed_solve(p, options, g)
-        runs.append(dict(solution_row(out), time_s=t))
+        runs.append(dict(solution_row(out, p), time_s=t))
         prog.step()
     return compile_s, flops, runs
 
@@ -595,16 +682,24 @@ def _throughput_worker(core, gait, N, K, pool_n, indices, reps, conn):
         t0 = time.perf_counter()
         out = jax.block_until_ready(fn(P, G))
         times.append(time.perf_counter() - t0)
-    conn.send((times, int(np.sum(np.asarray(out.status) == 0))))
+    conn.send((times, np.asarray(out.X), np.asarray(out.U)))
 
 
-def throughput_two_processes(gait, N, K, pool_n, B, reps, processes=2):
-    """``B`` solves split over ``processes`` pinned processes (one per core); returns (wall per batch, converged)."""
+def throughput_two_processes(gait, N, K, pool_n, B, reps, problems, processes=2):
+    """``B`` solves (member k: pool problem k mod pool_n, to worker k mod processes) split over ``processes``
+    pinned processes (one per core).
+
+    Returns:
+        ``(wall per batch (mean of reps), converged by the external KKT check, processes)``.
+    """
     cores = usable_cores(processes)
     args = [(cores[i], gait, N, K, pool_n, [k % pool_n for k in range(i, B, len(cores))], reps)
             for i in range(len(cores))]
     wall, results = run_pinned(_throughput_worker, args, 1800, "throughput")
-    return wall / reps, sum(r[1] for r in results), len(cores)
+    conv = 0
+    for (_, X, U), a in zip(results, args):
+        conv += sum(kkt_converged([problems[k] for k in a[5]], X, U))
+    return wall / reps, conv, len(cores)
 
 
 # Batches above this are not run vmapped, whole or in chunks of 8: slower than lax.map at every batch
@@ -647,7 +742,7 @@ def sec_throughput(sz: Sizes, gait: str, N: int, K: int) -> dict:
                     times.append(time.perf_counter() - t0)
                     prog.step()
                 it = np.asarray(out.iterations)
-                conv = (np.asarray(out.violation) <= VIOL_TOL) & (np.asarray(out.stationarity) <= STAT_TOL)
+                conv = np.asarray(kkt_converged([problems[k % pool_n] for k in range(B)], out.X, out.U))
                 thr = [B / t for t in times]
                 r = {"batch": B, "mode": mode, "chunk": chunk, "compile_s": compile_s, "times": times,
                      "solves_per_s_median": float(np.median(thr)), "solves_per_s_min": float(min(thr)),
@@ -661,22 +756,50 @@ def sec_throughput(sz: Sizes, gait: str, N: int, K: int) -> dict:
             except Exception:  # noqa: BLE001
                 rows.append([B, mode, "", "failed", traceback.format_exc().splitlines()[-1][:120], "", "", "", ""])
     B2 = max(b for b in sz.batches if b <= pool_n)
+    reps = _repeats(sz, B2)
+    jx2 = ip2 = None
     try:
-        reps = _repeats(sz, B2)
         log(f"  [throughput {label}] batch {B2} on two pinned processes (lax.map each)")
-        wall, conv, procs = throughput_two_processes(gait, N, K, pool_n, B2, reps)
-        r = {"batch": B2, "mode": f"{procs} processes, lax.map each", "chunk": 1, "solves_per_s_median": B2 / wall,
+        wall, conv, procs = throughput_two_processes(gait, N, K, pool_n, B2, reps, problems)
+        jx2 = B2 / wall
+        r = {"batch": B2, "mode": f"{procs} processes, lax.map each", "chunk": 1, "solves_per_s_median": jx2,
              "converged": conv, "processes": procs, "wall_per_batch_s": wall, "reps": reps}
         data_rows.append(r)
-        rows.append([B2, r["mode"], "", ms(wall), fmt(B2 / wall), f"(mean of {reps})", "", "", f"{conv}/{B2}"])
+        rows.append([B2, f"jaxmpc, {r['mode']}", "", ms(wall), fmt(jx2), f"(mean of {reps})", "", "",
+                     f"{conv}/{B2}"])
     except Exception:  # noqa: BLE001
-        rows.append([B2, "2 processes", "", "failed", traceback.format_exc().splitlines()[-1][:120], "", "", "", ""])
+        rows.append([B2, "jaxmpc, 2 processes", "", "failed", traceback.format_exc().splitlines()[-1][:120], "", "",
+                     "", ""])
+    ipopt_line = ""
+    if ipopt_available():
+        try:  # IPOPT on the same B2 problems, same split, same pinning, same repeats
+            log(f"  [throughput {label}] IPOPT, the same {B2} problems on two pinned processes")
+            same = [problems[k % pool_n] for k in range(B2)]
+            wall_i, _, rows_i = ipopt_parallel(same, f"throughput {label} ipopt2", 2, reps)
+            ip2 = B2 / wall_i
+            conv_i = sum(r_["converged"] for r_ in rows_i)
+            data_rows.append({"batch": B2, "mode": "IPOPT, 2 processes", "solves_per_s_median": ip2,
+                              "converged": conv_i, "processes": 2, "wall_per_batch_s": wall_i, "reps": reps,
+                              "peer": True})
+            rows.append([B2, "IPOPT, 2 processes pinned as jaxmpc's, one problem after another", "", ms(wall_i),
+                         fmt(ip2), f"(mean of {reps})", "", fmt(float(np.mean([r_["iterations"] for r_ in rows_i]))),
+                         f"{conv_i}/{B2}"])
+            ipopt_line = (f"\n**Two processes, same problems: jaxmpc {fmt(jx2)} solves/s ÷ IPOPT {fmt(ip2)} "
+                          f"solves/s = {fmt(ratio(jx2, ip2))}×** (both: the same {B2} problems, member k on the "
+                          f"process k mod 2, each process pinned to its own core, wall time from one start signal "
+                          f"to the last result, mean of {reps} passes).\n" if jx2 else "")
+            log(f"  [throughput {label}] two processes: jaxmpc / IPOPT = {fmt(ratio(jx2, ip2))}")
+        except Exception:  # noqa: BLE001
+            rows.append([B2, "IPOPT, 2 processes", "", "failed", traceback.format_exc().splitlines()[-1][:120], "",
+                         "", "", ""])
     md = (f"#### {label} (slots S = {options.max_slots}, footholds P = {options.max_footholds}; "
           f"timed repeats per batch: {', '.join(f'{b}: {_repeats(sz, b)}' for b in sz.batches)})\n\n"
           + table(["batch", "mode", "compile s", "median ms / batch", "solves/s (median)",
-                   "solves/s (min–max)", "iterations (slowest member)", "mean iterations", "converged"], rows)
-          + "\n")
-    return {"parts": {"b": md}, "data": {"label": label, "rows": data_rows, "threads": thread_count()}}
+                   "solves/s (min–max)", "iterations (slowest member)", "mean iterations",
+                   "converged (KKT check)"], rows)
+          + ipopt_line + "\n")
+    return {"parts": {"b": md}, "data": {"label": label, "rows": data_rows, "threads": thread_count(),
+                                         "two_process_ratio": ratio(jx2, ip2)}}
 
 
 def sec_float32(sz: Sizes) -> dict:
@@ -698,36 +821,49 @@ def sec_float32(sz: Sizes) -> dict:
         if ipopt_available():
             ip = ipopt_sequential(problems, f"float32 ipopt {label}")
             rel = [abs(rel_diff(r["objective"], i["objective"])) for r, i in zip(runs, ip)
-                   if i["success"] and np.isfinite(r["objective"])]
-            acc = (f" Objective vs IPOPT (float64) where IPOPT converged: |rel. diff| median "
+                   if i["converged"] and np.isfinite(r["objective"])]
+            acc = (f" Objective vs IPOPT (float64) where IPOPT converged (KKT check, "
+                   f"{sum(i['converged'] for i in ip)}/{len(ip)}): |rel. diff| median "
                    f"{fmt(np.median(rel) if rel else None)}, 90th pct "
                    f"{fmt(np.percentile(rel, 90) if rel else None)}.")
         thr_rows = []
-        batched = jax.jit(jax.vmap(lambda p, g: S.solve(p, options, g)))
         for B in sz.float32_batches:
             try:
                 sel = [problems[k % len(problems)] for k in range(B)]
                 P = stack(sel)
                 G = jax.vmap(lambda p: S.Guess(*_jax()[2].seed_guess(p)))(P)
+                batched = _batch_solver(options, None)  # a new function object: a real compile, timed
+                t0 = time.perf_counter()
                 compiled = batched.lower(P, G).compile()
-                jax.block_until_ready(compiled(P, G))
+                b_compile = time.perf_counter() - t0
+                out = jax.block_until_ready(compiled(P, G))
                 times = []
                 for _ in range(_repeats(sz, B)):
                     t0 = time.perf_counter()
                     jax.block_until_ready(compiled(P, G))
                     times.append(time.perf_counter() - t0)
-                thr_rows.append([B, ms(np.median(times)), fmt(B / np.median(times)),
-                                 f"{fmt(B / max(times))}–{fmt(B / min(times))}"])
+                conv = sum(kkt_converged(sel, out.X, out.U))
+                n_ok = int(np.sum(np.asarray(out.status) == 0))
+                thr_rows.append([B, "vmap whole batch", f"{b_compile:.1f}", ms(np.median(times)),
+                                 fmt(B / np.median(times)), f"{fmt(B / max(times))}–{fmt(B / min(times))}",
+                                 int(np.asarray(out.iterations).max()), f"{n_ok}/{B}", f"{conv}/{B}"])
             except Exception:  # noqa: BLE001
-                thr_rows.append([B, "failed", traceback.format_exc().splitlines()[-1][:120], ""])
+                thr_rows.append([B, "vmap whole batch", "", "failed", traceback.format_exc().splitlines()[-1][:120],
+                                 "", "", "", ""])
         data[label] = {"runs": runs, "compile_s": compile_s}
         parts.append(
-            f"#### float32, {label}\n\nCompile {compile_s:.1f} s. {len(runs)} single solves: median "
+            f"#### float32, {label}\n\nCompile (single solve: lower + compile of a new function object) {compile_s:.1f} s. {len(runs)} single solves: median "
             f"{ms(t['median'])} ms (p90 {ms(t['p90'])} ms), iterations mean {fmt(it['mean'])}, "
-            f"time per Newton step median {ms(per_it['median'])} ms; converged (violation, stationarity ≤ 1e-6) "
-            f"{sum(r['converged'] for r in runs)}/{len(runs)}; statuses: {_status_counts(runs)}; "
-            f"median stationarity at exit {fmt(stats([r['stationarity'] for r in runs])['median'])}.{acc}\n\n"
-            + table(["batch", "median ms / batch", "solves/s (median)", "solves/s (min–max)"], thr_rows) + "\n")
+            f"time per Newton step median {ms(per_it['median'])} ms; converged (KKT check at {VIOL_TOL:g}, "
+            f"evaluated in float64) {sum(r['converged'] for r in runs)}/{len(runs)}; statuses (float32 "
+            f"tolerances): {_status_counts(runs)}; median external stationarity "
+            f"{fmt(stats([r['kkt_stationarity'] for r in runs])['median'])}, median violation "
+            f"{fmt(stats([r['kkt_violation'] for r in runs])['median'])}.{acc}\n\n"
+            "Batches: the whole batch vmapped (`jax.jit(jax.vmap(solve))`, one call; every member runs until the "
+            "slowest stops). Compile: `lower(...).compile()` of a new function object, timed.\n\n"
+            + table(["batch", "batching", "compile s", "median ms / batch", "solves/s (median)", "solves/s (min–max)",
+                     "iterations (slowest member)", "status SUCCESS (float32 tolerances)",
+                     "converged (KKT check, 1e-6)"], thr_rows) + "\n")
     return {"parts": {"c": "\n".join(parts)}, "data": data}
 
 
@@ -752,66 +888,80 @@ def sec_convergence(sz: Sizes, gait: str) -> dict:
     sol = S.solve_problem(stack(problems))
     jax.block_until_ready(sol)
     batch_s = time.perf_counter() - t0
+    from benchmarks import kkt
+
     rows = []
+    checks = kkt.check_many(problems, np.asarray(sol.X), np.asarray(sol.U))
     for k in range(len(problems)):
         rows.append({"objective": float(sol.objective[k]), "iterations": int(sol.iterations[k]),
-                     "status": int(sol.status[k]), "violation": float(sol.violation[k]),
-                     "stationarity": float(sol.stationarity[k])})
-        rows[-1]["converged"] = rows[-1]["violation"] <= VIOL_TOL and rows[-1]["stationarity"] <= STAT_TOL
+                     "status": int(sol.status[k]), "violation": checks[k].violation,
+                     "stationarity": checks[k].stationarity, "converged": checks[k].converged})
     ip = None
     if ipopt_available():
         try:
             _, _, ip = ipopt_parallel(problems, f"convergence {gait} ipopt")
         except Exception:  # noqa: BLE001
-            ip = ipopt_sequential(problems, f"convergence {gait} ipopt")
+            ip = ipopt_sequential(problems, f"convergence {gait} ipopt", keep_solutions=True)
     n = len(problems)
     conv = sum(r["converged"] for r in rows)
     line = {"gait": gait, "N": N, "n": n, "converged": conv, "batch_s": batch_s,
             "status": _status_counts(rows), "mean_iters": float(np.mean([r["iterations"] for r in rows]))}
     fails = []
+    rel = [None] * n
     if ip is not None:
-        ok = [i["success"] for i in ip]
-        rel = [rel_diff(r["objective"], i["objective"]) if i["success"] else None for r, i in zip(rows, ip)]
-        line.update(ipopt_converged=sum(ok),
-                    agree=sum(1 for r, x in zip(rows, rel) if x is not None and r["converged"] and abs(x) <= AGREE_RTOL),
-                    lower=sum(1 for r, x in zip(rows, rel) if x is not None and r["converged"] and x < -AGREE_RTOL),
-                    higher=sum(1 for r, x in zip(rows, rel) if x is not None and r["converged"] and x > AGREE_RTOL),
-                    both=sum(1 for r, i in zip(rows, ip) if r["converged"] and i["success"]))
-    cross_confirmed = 0
+        rel = [rel_diff(r["objective"], i["objective"]) if (r["converged"] and i["converged"]) else None
+               for r, i in zip(rows, ip)]
+        higher = [x for x in rel if x is not None and x > AGREE_RTOL]
+        line.update(ipopt_converged=sum(i["converged"] for i in ip),
+                    ipopt_status_ok=sum(bool(i["success"]) for i in ip),
+                    agree=sum(1 for x in rel if x is not None and abs(x) <= AGREE_RTOL),
+                    lower=sum(1 for x in rel if x is not None and x < -AGREE_RTOL),
+                    higher=len(higher), higher_max=max(higher) if higher else None,
+                    both=sum(1 for x in rel if x is not None))
+    stays_both = sosc_both = 0
     for k, (r, m) in enumerate(zip(rows, meta)):
-        x = rel[k] if ip is not None else None
-        bad_obj = x is not None and r["converged"] and abs(x) > AGREE_RTOL
-        from_ours = from_ipopt = "–"
-        if bad_obj:
-            # Two different KKT points, or one solver stopped short?  Start each solver at the
-            # other's solution: if each stays there, both points are local minima of the same
-            # nonconvex problem (the bilinear r × f of (5)) and the seeds led to different ones.
+        x = rel[k]
+        differs = x is not None and abs(x) > AGREE_RTOL
+        from_ours = from_ipopt = sosc_txt = "–"
+        if differs:
+            # Start each solver at the other's solution and report whether it stays there (objective unchanged
+            # to AGREE_RTOL, converged by the KKT check); then the second-order check at both points.
             from benchmarks import peers
 
-            a = peers.solve_ipopt(problems[k], (np.asarray(sol.X[k]), np.asarray(sol.U[k])))
-            b_ref = peers.solve_ipopt(problems[k])
-            b = S.solve_problem(problems[k], init=S.Guess(jnp.asarray(b_ref.X), jnp.asarray(b_ref.U)))
-            stays_a = a.success and abs(rel_diff(r["objective"], a.objective)) <= AGREE_RTOL
-            b_conv = float(b.violation) <= VIOL_TOL and float(b.stationarity) <= STAT_TOL
-            stays_b = b_conv and abs(rel_diff(float(b.objective), b_ref.objective)) <= AGREE_RTOL
-            cross_confirmed += int(stays_a and stays_b)
+            Xj, Uj = np.asarray(sol.X[k]), np.asarray(sol.U[k])
+            Xi, Ui = ip[k]["_X"], ip[k]["_U"]
+            a = peers.solve_ipopt(problems[k], (Xj, Uj))
+            a_conv = kkt.check(problems[k], a.X, a.U).converged
+            b = S.solve_problem(problems[k], init=S.Guess(jnp.asarray(Xi), jnp.asarray(Ui)))
+            b_conv = kkt.check(problems[k], np.asarray(b.X), np.asarray(b.U)).converged
+            stays_a = a_conv and abs(rel_diff(r["objective"], a.objective)) <= AGREE_RTOL
+            stays_b = b_conv and abs(rel_diff(float(b.objective), ip[k]["objective"])) <= AGREE_RTOL
+            stays_both += int(stays_a and stays_b)
+            so_j, so_i = kkt.second_order(problems[k], Xj, Uj), kkt.second_order(problems[k], Xi, Ui)
+            sosc_both += int(so_j.ok and so_i.ok)
             from_ours = f"{fmt(a.objective, 6)} ({'stays' if stays_a else 'moves'})"
             from_ipopt = f"{fmt(float(b.objective), 6)} ({'stays' if stays_b else 'moves'})"
-        if not r["converged"] or bad_obj:
+            sosc_txt = f"{fmt(so_j.min_eig)} / {fmt(so_i.min_eig)}"
+        if not r["converged"] or differs:
             fails.append([m["phase"], fmt(m["speed"]), fmt(m["yaw_rate"]), m["seed"], status_name(r["status"]),
                           r["iterations"], fmt(r["violation"]), fmt(r["stationarity"]), fmt(r["objective"], 6),
                           fmt(ip[k]["objective"], 6) if ip is not None else "–",
-                          (("yes" if ip[k]["success"] else "no") if ip is not None else "–"),
-                          fmt(x) if x is not None else "–", from_ours, from_ipopt])
+                          (("yes" if ip[k]["converged"] else "no") if ip is not None else "–"),
+                          fmt(x) if x is not None else "–", from_ours, from_ipopt, sosc_txt])
     if ip is not None:
-        line["cross_confirmed"] = cross_confirmed
+        line["stays_both"] = stays_both
+        line["sosc_both"] = sosc_both
+        for i in ip:
+            i.pop("_X", None), i.pop("_U", None)
     md = ""
     if fails:
-        md = (f"<details><summary>{gait}: {len(fails)} problems not converged or not agreeing with IPOPT "
-              f"(scenario_problem(\"{gait}\", speed, yaw_rate, phase, seed), N={N}, K={K})</summary>\n\n"
-              + table(["phase", "speed", "yaw rate", "seed", "status", "iters", "violation", "stationarity",
-                       "objective", "IPOPT objective", "IPOPT ok", "rel. diff", "IPOPT started at ours",
-                       "jaxmpc started at IPOPT's"], fails) + "\n</details>\n\n")
+        md = (f"<details><summary>{gait}: {len(fails)} problems not converged (KKT check) or with objectives "
+              f"differing from IPOPT's (scenario_problem(\"{gait}\", speed, yaw_rate, phase, seed), N={N}, "
+              f"K={K})</summary>\n\n"
+              + table(["phase", "speed", "yaw rate", "seed", "status", "iters", "violation (KKT check)",
+                       "stationarity (KKT check)", "objective", "IPOPT objective", "IPOPT converged (KKT check)",
+                       "rel. diff", "IPOPT started at jaxmpc's point", "jaxmpc started at IPOPT's point",
+                       "reduced-Hessian min eig. (rel.), jaxmpc / IPOPT point"], fails) + "\n</details>\n\n")
     return {"parts": {"e_fail": md}, "data": {"line": line}}
 
 
@@ -864,7 +1014,7 @@ def sec_cases(sz: Sizes) -> dict:
         prog = Progress(f"case {name}", len(ps))
         for p, g in zip(ps, inits):
             t, out = timed_solve(p, options, g)
-            runs.append(dict(solution_row(out), time_s=t))
+            runs.append(dict(solution_row(out, p), time_s=t))
             prog.step()
         t = stats([r["time_s"] for r in runs])
         it = stats([r["iterations"] for r in runs])
@@ -877,7 +1027,7 @@ def sec_cases(sz: Sizes) -> dict:
             ipt = stats([r["time_s"] for r in ip])
             ipi = stats([r["iterations"] for r in ip])
             ip_txt = [f"{fmt(ipi['mean'])} ± {fmt(ipi['std'])}", f"{ms(ipt['mean'])} ± {ms(ipt['std'])}",
-                      f"{sum(r['success'] for r in ip)}/{len(ip)}"]
+                      f"{sum(r['converged'] for r in ip)}/{len(ip)}"]
         data[name] = {"runs": runs}
         rows.append([name, "f_ref" if forces else "0", "r_ref" if feet else "0", "0" if zero_r else "Table I",
                      f"{fmt(it['mean'])} ± {fmt(it['std'])}", f"{ms(t['mean'])} ± {ms(t['std'])}", ms(t["median"]),
@@ -999,12 +1149,12 @@ _register()
 # ---------------------------------------------------------------------------
 
 
-def run_child(name: str, quick: bool, out_path: str) -> int:
+def run_child(name: str, quick: bool, out_path: str, tiny: bool = False) -> int:
     fn, x64 = SECTIONS[name]
     import jax
 
     jax.config.update("jax_enable_x64", x64)
-    sz = QUICK if quick else FULL
+    sz = TINY if tiny else QUICK if quick else FULL
     t0 = time.perf_counter()
     try:
         res = fn(sz)
@@ -1018,13 +1168,15 @@ def run_child(name: str, quick: bool, out_path: str) -> int:
     return 0
 
 
-def run_section(name: str, quick: bool, timeout: float, retries: int = 1) -> dict:
+def run_section(name: str, quick: bool, timeout: float, retries: int = 1, tiny: bool = False) -> dict:
     for attempt in range(retries + 1):
         with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as fh:
             path = fh.name
         cmd = [sys.executable, str(pathlib.Path(__file__).resolve()), "--child", name, "--child-out", path]
         if quick:
             cmd.append("--quick")
+        if tiny:
+            cmd.append("--tiny")
         t0 = time.perf_counter()
         proc = subprocess.Popen(cmd, stdout=sys.stderr, stderr=sys.stderr, start_new_session=True)
         try:
@@ -1071,7 +1223,10 @@ def build_report(results: dict, info: dict, quick: bool, sz: Sizes, started: str
            "Timings are wall times of compiled calls with compilation excluded (reported separately), "
            "`block_until_ready` after each; problems are `jaxmpc.scenario_problem(gait, speed, yaw_rate, phase, "
            "seed)` draws (perturbed roll/pitch ±0.3 rad, horizontal velocity ±0.5 m/s, height ±0.05 m). "
-           f"Converged means violation ≤ {VIOL_TOL:g} (SI) and stationarity ≤ {STAT_TOL:g}.\n\n",
+           f"**Converged**, in every table and count below, {CONVERGED_MEANING}.\n\n"
+           "Every ratio in this file is computed and printed by this script.\n\n"
+           + ("**A persistent JAX compilation cache is configured** (jax_compilation_cache_dir in the table "
+              "below): compile times may be cache loads.\n\n" if info.get("jax_compilation_cache_dir") else ""),
            "## Machine and versions\n\n", _machine_md(info, quick, sz)]
 
     def failures(prefix):
@@ -1093,8 +1248,10 @@ def build_report(results: dict, info: dict, quick: bool, sz: Sizes, started: str
                "`lax.map` one member after another (each stops at its own iteration count; the default of "
                "`solve_problem` and `simulate_batch` on the CPU), `lax.map` over chunks of 8 vmapped members, and "
                "the whole batch vmapped (a vmapped while loop runs until its slowest member stops, so every member "
-               "pays the worst member's iterations). The two-process row splits the batch over two processes "
-               "pinned to one core each, as IPOPT's two-process row in (d).\n\n")
+               "pays the worst member's iterations). The two-process rows split the batch over two processes "
+               "pinned to one core each: jaxmpc (`lax.map` in each) and IPOPT on the same problems, split and "
+               "pinned the same way, timed the same way; the script prints their ratio under each table. "
+               "Compile: `lower(...).compile()` of a new function object, timed.\n\n")
     out.append(parts("throughput:", "b") + failures("throughput:"))
     out.append("## (c) float32\n\nSame solver in a process with x64 off (problems built in float32). In float32 "
                "the solver raises its tolerances to `SolverOptions.low_precision_tolerance`, so the float64 "
@@ -1110,19 +1267,35 @@ def build_report(results: dict, info: dict, quick: bool, sz: Sizes, started: str
     if lines:
         rows = []
         for ln in lines:
-            rows.append([ln["gait"], ln["N"], ln["n"], f"{ln['converged']}/{ln['n']} ({100 * ln['converged'] / ln['n']:.0f}%)",
-                         fmt(ln["mean_iters"]), ln["status"], ln.get("ipopt_converged", "–"), ln.get("both", "–"),
-                         ln.get("agree", "–"), ln.get("lower", "–"), ln.get("higher", "–"),
-                         ln.get("cross_confirmed", "–"), f"{ln['batch_s']:.1f}"])
+            n_ = ln["n"]
+            differ = ln["lower"] + ln["higher"] if "lower" in ln else None
+            rows.append([ln["gait"], ln["N"], n_, f"{ln['converged']}/{n_} ({100 * ln['converged'] / n_:.0f}%)",
+                         fmt(ln["mean_iters"]), ln["status"],
+                         f"{ln['ipopt_converged']}/{n_} (IPOPT's own flag: {ln['ipopt_status_ok']})"
+                         if "ipopt_converged" in ln else "–",
+                         f"{ln['both']}/{n_}" if "both" in ln else "–", ln.get("agree", "–"),
+                         differ if differ is not None else "–", ln.get("lower", "–"),
+                         f"{ln['higher']}" + (f" (max {fmt(ln['higher_max'])})" if ln.get("higher_max") else "")
+                         if "higher" in ln else "–",
+                         ln.get("stays_both", "–"), ln.get("sosc_both", "–"), f"{ln['batch_s']:.1f}"])
+        tot = [sum(ln.get(k, 0) or 0 for ln in lines) for k in ("n", "converged", "ipopt_converged", "both")]
         out.append("Speeds U(0, 2.5) m/s, yaw rates U(−1.5, 1.5) rad/s, every phase, K = 4, the gait's N; "
-                   "`solve_problem` on the whole batch (default options).\n\n"
-                   + table(["gait", "N", "problems", "jaxmpc converged", "mean iters", "statuses", "IPOPT converged",
-                            "both converged", f"agree ≤ {AGREE_RTOL:g}", "jaxmpc lower", "jaxmpc higher",
-                            "of those, both points local minima", "batch wall s (incl. compile)"], rows)
-                   + "\nWhere the objectives differ, each solver is started at the other's solution: "
-                   "'both points local minima' counts the problems where each stays at its start (IPOPT "
-                   "converges there and jaxmpc converges at IPOPT's point, objectives unchanged to "
-                   f"{AGREE_RTOL:g}): two KKT points of one nonconvex problem, reached from the same seed.\n")
+                   "`solve_problem` on the whole batch (default options). Converged: the KKT check (above), "
+                   "the same function for both solvers.\n\n"
+                   + table(["gait", "N", "problems", "jaxmpc converged", "mean iters", "jaxmpc statuses",
+                            "IPOPT converged", "both converged", f"objectives agree ≤ {AGREE_RTOL:g}",
+                            "objectives differ", "jaxmpc lower", "jaxmpc higher (max rel. excess)",
+                            "of those differing, each solver started at the other's point stays there",
+                            "of those differing, second-order sufficient condition at both points",
+                            "batch wall s (incl. compile)"], rows)
+                   + f"\nAll gaits: jaxmpc converged {tot[1]}/{tot[0]}, IPOPT {tot[2]}/{tot[0]}, both {tot[3]}/"
+                   f"{tot[0]}.\n\nWhere both converged and the objectives differ by more than {AGREE_RTOL:g} "
+                   "(relative), IPOPT is started at jaxmpc's solution and jaxmpc at IPOPT's; 'stays there' "
+                   "counts the problems where both runs converge (KKT check) with the objective unchanged to "
+                   f"{AGREE_RTOL:g}. The second-order column counts the problems where, at both points, the "
+                   "Hessian of the Lagrangian (least-squares multipliers) reduced to the null space of the "
+                   "equality and strongly active inequality Jacobians is positive definite "
+                   "(`benchmarks/kkt.py: second_order`): two strict local minima of one nonconvex problem.\n")
     out.append(parts("convergence:", "e_fail") + failures("convergence:"))
     out.append("## (f) Horizon scaling (trot, K = 4, single solves)\n\n")
     out.append(parts("horizon", "f") + failures("horizon"))
@@ -1166,6 +1339,8 @@ def _flops_md(results) -> str:
                          fmt(f / med / 1e9), f"{100 * f / med / 1e9 / p64:.2f}%" if p64 else "–"])
         if name.startswith("throughput:") and res.get("ok"):
             for r in d.get("rows", []):
+                if r.get("processes", 1) > 1 or r.get("peer"):  # multi-process and peer rows: no XLA count
+                    continue
                 if not r.get("flops_body"):
                     rows.append([d.get("label"), f"batch {r.get('batch')}", "n/a (no XLA flop count)", "", "", ""])
                 if r.get("flops_body"):
@@ -1187,6 +1362,8 @@ def _flops_md(results) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="smaller problem counts, batches up to 256")
+    ap.add_argument("--tiny", action="store_true", help="smoke test: a few problems per section (implies "
+                                                        "--quick's output file; figures meaningless)")
     ap.add_argument("--out", default=None, help="results file (default benchmarks/RESULTS.md; "
                                                 "with --quick <tmp>/RESULTS_quick.md)")
     ap.add_argument("--sections", default=None, help="comma-separated subset of: " + ", ".join(SECTIONS))
@@ -1195,7 +1372,7 @@ def main(argv=None) -> int:
     ap.add_argument("--child-out", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
-        return run_child(args.child, args.quick, args.child_out)
+        return run_child(args.child, args.quick, args.child_out, args.tiny)
 
     # Small dense linear algebra (SciPy's SLSQP and trust-constr, jaxlib's LAPACK
     # calls for one problem, IPOPT) runs faster and far less noisily with one
@@ -1206,7 +1383,9 @@ def main(argv=None) -> int:
     jax.config.update("jax_enable_x64", True)
     from benchmarks import _machine
 
-    sz = QUICK if args.quick else FULL
+    if args.tiny:
+        args.quick = True
+    sz = TINY if args.tiny else QUICK if args.quick else FULL
     out = pathlib.Path(args.out) if args.out else (
         pathlib.Path(tempfile.gettempdir()) / "RESULTS_quick.md" if args.quick else ROOT / "benchmarks" / "RESULTS.md")
     names = list(SECTIONS) if not args.sections else [s.strip() for s in args.sections.split(",") if s.strip()]
@@ -1223,7 +1402,7 @@ def main(argv=None) -> int:
         el = time.perf_counter() - t_all
         eta = el / k * (len(names) - k) if k else float("nan")
         log(f"== [{k + 1}/{len(names)}] {name}  (elapsed {_fmt_s(el)}, ETA {_fmt_s(eta)})")
-        results[name] = run_section(name, args.quick, timeout)
+        results[name] = run_section(name, args.quick, timeout, tiny=args.tiny)
         res = results[name]
         log(f"== {name}: {'ok' if res.get('ok') else 'FAILED'} in {_fmt_s(res.get('elapsed_s', 0))}")
         if not res.get("ok"):
