@@ -56,7 +56,9 @@ RECOVERY_SPEED = 0.1  # m/s: "speed error back under 0.1 m/s" (issue), within RE
 RECOVERY_TIME = 2.0  # s
 SPEED_TOL = 0.05  # m/s: mean |speed error| after the first second, for a gait to "hold"
 IPOPT_ITERATIONS = {"A": 28, "B": 26, "C": 19, "D": 6}  # SPEC §9, trot, measured with IPOPT
+SOLVE_REPEATS = 3  # each case-experiment solve re-run alone this many times; the best time counts
 CASE_GAITS = ("trot", "bound", "rotary_gallop")
+RAMP_STEADY = 2.0  # s: the ramp's steady state is measured over its last this many seconds
 
 
 class Sizes(NamedTuple):
@@ -210,7 +212,7 @@ def _exp_cases(sizes: Sizes, out: str, log: Callable) -> dict:
             scenario = standing_start(g, 1.0)
             config = LoopConfig(n_phases=_n_phases(g), duration=sizes.cases, seed=case)
             r = jax.tree_util.tree_map(np.asarray, simulate(scenario, config))
-            times = time_solves(scenario, r, config, repeats=3)
+            times = time_solves(scenario, r, config, repeats=SOLVE_REPEATS)
             its = np.asarray(r.log.iterations)[np.asarray(r.log.running)]
             s = summary(r)
             results[f"{g}/{case}"] = {
@@ -260,7 +262,7 @@ def _exp_push(sizes: Sizes, out: str, log: Callable) -> dict:
 def _ramp_measures(r: Rollout, sizes: Sizes) -> dict:
     s = summary(r)
     series = division_series(r)
-    late = series["t"] >= sizes.ramp - 2.0
+    late = series["t"] >= sizes.ramp - RAMP_STEADY
     settled = series["t"] >= 1.0
     return {
         "fallen": bool(s["fallen"]), "mean_speed_error": float(np.mean(np.abs(series["speed_error"][settled]))),
@@ -400,6 +402,18 @@ def _outcome(run):
     return "holds" if run["mean_speed_error"] <= SPEED_TOL else f"no fall, speed error {run['mean_speed_error']:.3f}"
 
 
+def _body_rate_falls(runs) -> str:
+    """The runs that fall with the body rate but hold with Euler rates, with the pitch they hold at."""
+    fell = [(g, v) for g, v in _gait_runs()
+            if runs[f"{g}@{v:g}/body"]["fallen"] and not runs[f"{g}@{v:g}/paper"]["fallen"]]
+    if not fell:
+        return "In this run no gait that holds with Euler rates falls with the body rate."
+    return ("Runs that fall with the body rate and hold with Euler rates: " + "; ".join(
+        f"{g} at {v:g} m/s (falls at {runs[f'{g}@{v:g}/body']['fall_time']:.1f} s; with Euler rates mean "
+        f"pitch {_fmt(runs[f'{g}@{v:g}/paper']['mean_pitch'], 2)} rad, max "
+        f"{_fmt(runs[f'{g}@{v:g}/paper']['max_abs_pitch'], 2)} rad)" for g, v in fell) + ".")
+
+
 def _report_gaits(res) -> list[str]:
     runs = res["runs"]
     lines = ["## Gaits with one weight set (Fig. 5)", "",
@@ -422,20 +436,20 @@ def _report_gaits(res) -> list[str]:
               f"{held['midpoint']} of {n_runs} with the midpoint arm.", "",
               "What differs and why. Eq. (9) holds each lever arm r fixed over a division while the true "
               "foot is world-fixed, so the true arm shrinks by about v·Δt/2 and every stance adds a nose-down "
-              "pitch rate (SPEC §3; `tests/test_model.py` measures 0.22 rad/s per K = 4 trot division at "
-              "1 m/s). Gaits that put large forces on few divisions (pronk: 2 m g on four feet, no stance in "
-              "flight to correct it) or run fast (2 m/s) accumulate it. The midpoint arm `r − ṗΔt/2` "
-              "(`Params(arm_lag=0.5)`) removes most of it; the paper's form stays the library default. "
+              "pitch rate of about Δt·(vΔt/2)·Σf_z/I_yy per division (SPEC §3; "
+              "`tests/test_model.py::test_midpoint_arm_removes_most_of_the_lever_arm_artefact` checks it "
+              "against the truth model). Gaits that put large forces on few divisions (pronk: 2 m g on four "
+              "feet, no stance in flight to correct it) or run fast (2 m/s) accumulate it. The midpoint arm "
+              "`r − ṗΔt/2` (`Params(arm_lag=0.5)`) removes most of it; the paper's form stays the library default. "
               "`stand` has every foot down all the time, so it cannot walk at 1 m/s: its 1 m/s row shows "
               "what happens when asked to.", "",
               "### What the MPC's ω is measured as", "",
               "The control model's kinematics are Θ̇ = ω (eqs. 7–8), so the library measures its ω as the "
               "Euler-angle rates Θ̇ of the truth state (`LoopConfig(angular_rate=\"euler\")`, the default; "
-              "both columns above). SPEC §3 words it as the body rate ᴮω; the two agree at zero roll and "
-              "pitch. At the pitch the paper's arm gives a pronk or a 2 m/s trot (0.2–0.6 rad), the body "
-              "rate's yaw component enters the model as roll rate, and the loop's roll mode grows from "
-              "round-off (about 8× per second in the pronk). The same runs with the body rate "
-              "(`angular_rate=\"body\"`, paper arm):", "",
+              "both columns above). SPEC §3 originally worded it as the body rate ᴮω; the two agree at zero "
+              "roll and pitch. Away from zero pitch the body rate's yaw component enters the model as roll rate, "
+              "and the loop's roll mode can grow from round-off. " + _body_rate_falls(runs)
+              + " The same runs with the body rate (`angular_rate=\"body\"`, paper arm):", "",
               "| gait | speed (m/s) | body rate | speed error | max roll / pitch (rad) | mean pitch (rad) |",
               "| --- | --- | --- | --- | --- | --- |"]
     for g, v in _gait_runs():
@@ -454,7 +468,8 @@ def _report_cases(res) -> list[str]:
              "gait; case A fell. SPEC §9 measured IPOPT iterations on the trot: "
              + ", ".join(f"{k} {v}" for k, v in IPOPT_ITERATIONS.items())
              + ", and case A did not fall with IPOPT. Every solve below uses its case's seed (no warm start); "
-             "A–C set R = 0. Solve times: each solve re-run alone, best of 3 repeats; mean ± std over the run's solves.", "",
+             f"A–C set R = 0. Solve times: each solve re-run alone, best of {SOLVE_REPEATS} repeats; mean ± std "
+             "over the run's solves.", "",
              "| gait | case | outcome | solves | failed solves | iterations mean ± std | solve ms mean ± std |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     for g in CASE_GAITS:
@@ -480,8 +495,8 @@ def _report_push(res) -> list[str]:
              "recovers from 0, 0.5 and 1.0 m/s pushed in either phase, peak roll about 0.5 rad. Recovered "
              f"means no fall and |speed error| below {RECOVERY_SPEED} m/s from at most {RECOVERY_TIME:g} s "
              "after the push on.", "",
-             "| speed (m/s) | pushed at phase | recovered | speed error < 0.1 m/s after (s) | peak roll (rad) | "
-             "peak pitch (rad) | reach events |", "| --- | --- | --- | --- | --- | --- | --- |"]
+             f"| speed (m/s) | pushed at phase | recovered | speed error < {RECOVERY_SPEED:g} m/s after (s) | "
+             "peak roll (rad) | peak pitch (rad) | reach events |", "| --- | --- | --- | --- | --- | --- | --- |"]
     for r in runs.values():
         lines.append(f"| {r['speed']:g} | {r['phase']} | {_fmt(r['recovered'])} | {_fmt(r['recovery_s'], 2)} | "
                      f"{r['peak_roll']:.2f} | {r['peak_pitch']:.2f} | {r['reach_events']} |")
@@ -494,10 +509,11 @@ def _report_ramp(res) -> list[str]:
     m = r["midpoint"]
     rows = [("fell", "no", lambda x: _fmt(x["fallen"])),
             ("mean abs speed error after 1 s (m/s)", "—", lambda x: f"{x['mean_speed_error']:.4f}"),
-            ("speed over the last 2 s (m/s)", "1", lambda x: f"{x['final_speed']:.3f}"),
+            (f"speed over the last {RAMP_STEADY:g} s (m/s)", "1", lambda x: f"{x['final_speed']:.3f}"),
             ("steady pitch (deg, + nose-down)", "≈ 5", lambda x: f"{x['steady_pitch_deg']:.1f}"),
             ("peak roll (deg)", "≲ 1", lambda x: f"{x['peak_roll_deg']:.2f}"),
-            ("peak roll over the last 2 s, at 1 m/s (deg)", "—", lambda x: f"{x['steady_peak_roll_deg']:.2f}")]
+            (f"peak roll over the last {RAMP_STEADY:g} s, at 1 m/s (deg)", "—",
+             lambda x: f"{x['steady_peak_roll_deg']:.2f}")]
     transient = r["steady_peak_roll_deg"] < 0.9 * r["peak_roll_deg"]
     follows_pitch = m["peak_roll_deg"] < 0.5 * r["peak_roll_deg"]
     return (["## Acceleration to 1 m/s (Fig. 10)", "",
@@ -505,11 +521,11 @@ def _report_ramp(res) -> list[str]:
             "| measure | paper | measured | midpoint arm |", "| --- | --- | --- | --- |"]
             + [f"| {name} | {paper} | {cell(r)} | {cell(m)} |" for name, paper, cell in rows]
             + ["",
-               "The steady pitch is the lever-arm artefact of SPEC §3 (≈ 6.7° at 1 m/s with K = 4 in an "
-               "independent implementation); the paper's ≈ 5° is the same effect. "
+               "The steady pitch is the lever-arm artefact of SPEC §3 (compare the midpoint-arm column); the "
+               "paper's ≈ 5° is the same effect. "
                f"The peak roll is {'' if transient else 'not '}a transient: the steady 1 m/s trot of the last "
-               f"2 s rolls up to {r['steady_peak_roll_deg']:.2f}°. With the midpoint arm, which removes the pitch "
-               f"artefact, the peak roll is {m['peak_roll_deg']:.2f}°"
+               f"{RAMP_STEADY:g} s rolls up to {r['steady_peak_roll_deg']:.2f}°. With the midpoint arm the peak "
+               f"roll is {m['peak_roll_deg']:.2f}°"
                + (", so the roll goes with the nose-down pitch." if follows_pitch else "."), "",
                "![ramp](fig10_ramp.png)", ""])
 
@@ -527,6 +543,33 @@ def _report_turn(res) -> list[str]:
               "Yaw rate is the world-z rate of the body (differenced yaw at division ends) averaged over the "
               "second half of each turn.", "", "![turn](fig11_turn.png)", ""]
     return lines
+
+
+def provenance() -> str:
+    """What produced a report: ``commit <git describe --always --dirty>`` of this checkout.
+
+    Falls back to ``jaxmpc <version>`` where the package is not inside its own git
+    checkout (an installed copy, no git): a checkout that merely encloses an
+    installed package must not be reported as its commit.
+    """
+    import subprocess
+
+    from jaxmpc import __version__
+
+    package = os.path.dirname(os.path.realpath(__file__))
+
+    def git(*args):
+        done = subprocess.run(("git", "-C", package) + args, capture_output=True, text=True, timeout=10,
+                              check=True)
+        return done.stdout.strip()
+
+    try:
+        top = git("rev-parse", "--show-toplevel")
+        if os.path.realpath(os.path.join(top, "jaxmpc")) != package:
+            raise RuntimeError("the enclosing checkout is not jaxmpc's")
+        return f"commit {git('describe', '--always', '--dirty')}"
+    except (OSError, subprocess.SubprocessError, RuntimeError):
+        return f"jaxmpc {__version__} (not a git checkout)"
 
 
 _REPORTS = {"gaits": _report_gaits, "cases": _report_cases, "push": _report_push, "ramp": _report_ramp,
@@ -594,7 +637,8 @@ def reproduce(out: str, *, quick: bool = False, only: tuple[str, ...] | None = N
     header = [
         "# Reproduction of Sec. IV",
         "",
-        "Generated by `jaxmpc reproduce" + (" --quick" if quick else "") + "`; do not edit by hand. "
+        "Generated by `jaxmpc reproduce" + (" --quick" if quick else "") + f"` from {provenance()} on "
+        + time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()) + "; do not edit by hand. "
         + ("**Quick run: durations are shortened; numbers are a smoke test, not the reproduction.** " if quick
            else "")
         + f"jaxmpc {__version__}, jax {_jax.__version__}, {_jax.default_backend()} "
