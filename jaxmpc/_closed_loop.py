@@ -134,7 +134,7 @@ class LoopConfig:
         settle_time: speed errors are averaged from this time on, s.
         angular_rate: what the MPC's ``ω`` is measured as: ``"euler"`` (the
             Euler-angle rates ``Θ̇``, consistent with the model's ``Θ̇ = ω``
-            of eqs. 7–8) or ``"body"`` (the body rate, SPEC §3's wording);
+            of eqs. 7–8) or ``"body"`` (the body rate, SPEC §3's original wording);
             see :func:`~jaxmpc.measure`.
     """
 

@@ -99,6 +99,12 @@ def load_problem(path: str | os.PathLike) -> ProblemFile:
         raise ValueError(f"cannot read problem file {os.fspath(path)!r}: {err}") from None
     with data:
         arrays = {k: data[k] for k in data.files}
+    if "format" in arrays:
+        version = arrays["format"]
+        version = version.item() if version.shape == () else version
+        if not isinstance(version, str) or version != FORMAT_VERSION:
+            raise ValueError(f"problem file {os.fspath(path)!r} has key 'format' = {version!r}; this version of "
+                             f"jaxmpc reads {FORMAT_VERSION!r} (or files without the key, the reference layout)")
     missing = [k for k in _REQUIRED if k not in arrays]
     if missing:
         raise ValueError(f"problem file {os.fspath(path)!r} lacks keys: {', '.join(missing)}")

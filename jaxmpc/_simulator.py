@@ -337,7 +337,7 @@ def measure(state: TruthState, previous_yaw, angular_rate: str = "euler") -> Arr
     so by default its ``ω`` is measured as the Euler-angle rates ``Θ̇``
     (:func:`~jaxmpc.rotations.euler_rates`), which makes the model's
     first-stage ``Θ̇`` exact.  ``"body"`` feeds the body rate ``ᴮω`` instead
-    (SPEC §3's wording): the two agree at zero roll and pitch, but at the
+    (SPEC §3's original wording): the two agree at zero roll and pitch, but at the
     pitch a pronk or a 2 m/s trot reaches with the paper's lever arm
     (0.2–0.6 rad) the body rate's yaw component enters the model as roll rate,
     and the closed loop's roll mode grows from round-off until it falls

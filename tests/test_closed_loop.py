@@ -6,9 +6,14 @@ them (and by tests/test_plots.py when run in the same session); the batch and
 the gradient each compile once more.
 
 Tolerances:
-    SPEED_TOL: the brief's bound on mean |speed error| after the first
-        second of a 1 m/s trot (an independent implementation of the SPEC
-        gets ~0.002 m/s; this one ~0.001).
+    SPEED_TOL, VELOCITY_TOL: mean |speed error| and mean velocity error
+        after the first second of the 1 m/s trot, m/s.  Measured 0.0011 and
+        0.0036 (an independent implementation of the SPEC gets ~0.002 speed
+        error; the brief's bound is 0.05); the floors are ~2.5x the
+        measurements, room for round-off to move a solve's active set, not
+        for a controller that tracks worse.
+    MIDPOINT_SPEED_TOL: the same with the midpoint arm; measured 0.0002
+        (0.00044 velocity error), floor 3x.
     PUSH_SPEED_TOL: 1.5 s after the paper's push the trot is back within
         this of its command at the phase starts (measured: ~0.01 m/s).
     BATCH_TOL: the brief's bound for batch vs single rollouts in float64,
@@ -19,10 +24,11 @@ Tolerances:
         plans equal to 2e-13 N); iteration counts are therefore compared
         only loosely, and the plans after such a solve still agree to
         ~3e-9 N (relative 1e-11).
-    GRAD_RTOL: the brief's 10% between the implicit-VJP gradient and
-        central differences (the solves converge quadratically, far below
-        their 1e-6 stopping tolerance, so the differences are not limited
-        by them).
+    GRAD_RTOL: implicit-VJP gradient of the closed loop vs central
+        differences (step ∛eps·max(1, |x|)).  Measured relative errors:
+        3.5e-9 on Q[6] and 5.1e-6 on R[5] (the R[5] difference is the finite
+        difference's own truncation: a 1e-3 step already moves it 20%); the
+        floor is 3x the larger (the brief allowed 10%).
 """
 
 import dataclasses
@@ -58,11 +64,13 @@ from jaxmpc._params import Params, Weights
 from jaxmpc._simulator import TruthState
 from jaxmpc._solver import Guess
 
-SPEED_TOL = 0.05
+SPEED_TOL = 0.003
+VELOCITY_TOL = 0.008
+MIDPOINT_SPEED_TOL = 0.0006
 PUSH_SPEED_TOL = 0.05
 YAW_TOL = 0.1  # rad: a turning trot lags its desired yaw by a few degrees (measured: ~0.02)
 BATCH_TOL = 1e-9
-GRAD_RTOL = 0.10
+GRAD_RTOL = 1.5e-5
 
 PAPER_PUSH = (-23.1, 8.25, 0.0)  # N s, Sec. IV-C
 CONFIG = LoopConfig(duration=3.0)  # trot, N = 2, K = 4, seed D, full logs
@@ -119,8 +127,8 @@ def test_trot_tracks_speed(trot):
     assert s["time"] == pytest.approx(CONFIG.duration)
     assert s["solves"] == 12  # 3 s of 0.25 s phases
     assert s["mean_speed_error"] <= SPEED_TOL
-    assert s["mean_velocity_error"] <= SPEED_TOL
-    assert s["failures"] <= 1
+    assert s["mean_velocity_error"] <= VELOCITY_TOL
+    assert s["failures"] == 0  # measured: every solve converges
     # SPEC §3: the trot settles nose-down (positive pitch), not level.
     assert 0.0 < np.mean(np.asarray(trot.log.measured)[4:, 4]) < 0.25
     assert np.all(np.isfinite(np.asarray(trot.log.states.p)))
@@ -182,14 +190,14 @@ def test_midpoint_arm_levels_the_trot(trot):
     mid = simulate(scenario, CONFIG)
     assert _closed_loop_jit._cache_size() == size
     s = summary(mid)
-    assert not s["fallen"] and s["mean_speed_error"] <= SPEED_TOL
+    assert not s["fallen"] and s["mean_speed_error"] <= MIDPOINT_SPEED_TOL
 
     def steady_pitch(r):
         keep = np.asarray(r.log.time) >= 1.0
         return float(np.mean(np.asarray(r.log.measured)[keep, 4]))
 
     paper = steady_pitch(trot)
-    assert 0.04 < paper < 0.25  # SPEC §3 measured 6.7° = 0.117 rad
+    assert 0.04 < paper < 0.25  # the lever-arm artefact's nose-down pitch (SPEC §3)
     assert abs(steady_pitch(mid)) < 0.3 * paper
 
 
@@ -252,6 +260,51 @@ def test_fallen_rollout_is_frozen(batch):
     assert not np.any(np.asarray(log.running)[np.asarray(log.time) > float(s["fall_time"][2])])
     # The fallen member stops counting solves; the others ran all 12.
     assert list(s["solves"][:2]) == [12, 12] and s["solves"][2] < 12
+
+
+# The MPC's reach (23) cut to 5 cm: no stance can keep its foot that close to the hip
+# while the body moves, so every solve ends at the iteration cap (measured: all 8
+# solves before the fall MAX_ITERATIONS, 50 iterations; the reference policy alone
+# falls at 1.87 s).  Data, not configuration: the trot's compiled loop runs it.
+UNREACHABLE = 0.05
+
+
+def test_failed_solves_run_the_reference_policy(trot):
+    """``on_failure="reference"`` (the default): a solve that fails is counted and the
+    phase runs the reference policy (x_d with x̂_0 measured, u_ref), never NaN."""
+    from jaxmpc._solver import Status
+
+    assert CONFIG.on_failure == "reference"
+    size = _closed_loop_jit._cache_size()
+    sc = _scenario(1.0)
+    sc = sc._replace(model=dataclasses.replace(sc.model, lmax_mpc=UNREACHABLE))
+    r = simulate(sc, CONFIG)
+    assert _closed_loop_jit._cache_size() == size
+    s = summary(r)
+    log = jax.tree_util.tree_map(np.asarray, r.log)
+    running = log.running
+    assert s["solves"] == np.count_nonzero(running) >= 4
+    assert s["failures"] == s["solves"]
+    assert np.array_equal(log.failed, running)
+    assert np.all(log.status[running] == Status.MAX_ITERATIONS)
+    for leaf in jax.tree_util.tree_leaves(log):
+        if leaf.dtype.kind == "f":
+            assert np.all(np.isfinite(leaf))
+    # The applied plan is the reference policy: its first state is the measurement and,
+    # in the first phase (whose inputs are known: the standing start), X = x_d and U = u_ref.
+    np.testing.assert_array_equal(log.plan_X[running][:, 0], log.measured[running])
+    ref = build_problem(log.measured[0], np.asarray(sc.footholds), "trot", 0, (1.0, 0.0, 0.0),
+                        yaw_d0=float(log.yaw_desired[0]), params=sc.model, weights=sc.weights)
+    np.testing.assert_allclose(log.plan_U[0], np.asarray(ref.uref), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(log.plan_X[0, 1:], np.asarray(ref.xd)[1:], rtol=1e-12, atol=1e-12)
+    # The truth model ran those forces, held over the phase's divisions.
+    K = CONFIG.divisions
+    forces = log.plan_U[0].reshape(-1, 4, 2, 3)[:K, :, 1, :]
+    np.testing.assert_array_equal(log.forces[0], forces)
+    # The same scenario with the default reach converges and runs its solution instead.
+    good = jax.tree_util.tree_map(np.asarray, trot.log)
+    assert summary(trot)["failures"] == 0 and np.all(good.status[good.running] == Status.SUCCESS)
+    assert np.max(np.abs(good.plan_U[0] - log.plan_U[0])) > 1.0
 
 
 def test_gradient_matches_finite_differences():

@@ -82,6 +82,24 @@ def test_load_rejects_bad_files(tmp_path):
         jaxmpc.load_problem(tmp_path / "missing.npz")
 
 
+def test_load_refuses_another_format_version(tmp_path):
+    """A file that says it is written in another version of the format is refused, not misread.
+
+    ``FORMAT_VERSION`` is written under ``format``; files without the key (the
+    reference layout) load as version 1 (test_reference_files_load_as_they_are).
+    """
+    p = jaxmpc.scenario_problem("trot", 1.0, seed=1)
+    path = tmp_path / "p.npz"
+    jaxmpc.save_problem(path, p)
+    with np.load(path, allow_pickle=False) as d:
+        arrays = {k: d[k] for k in d.files}
+    assert str(arrays["format"]) == jaxmpc.FORMAT_VERSION
+    jaxmpc.load_problem(path)  # our own version loads
+    for other in ("jaxmpc-problem-2", "jaxmpc-problem-0", "something-else"):
+        with pytest.raises(ValueError, match="format"):
+            jaxmpc.load_problem(_write(tmp_path / f"{other}.npz", **dict(arrays, format=np.asarray(other))))
+
+
 def test_cli_problem(tmp_path, capsys):
     out = tmp_path / "bound.npz"
     assert main(["problem", "--gait", "bound", "--speed", "1.0", "--yaw-rate", "0.5", "--phase", "1",

@@ -7,7 +7,6 @@ every problem here has active friction (24) and reach (23) rows, counted by
 multiplier, and the functional is a random linear one of the whole (X*, U*).
 """
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -34,8 +33,8 @@ OPTIONS = sv.SolverOptions(max_slots=24, max_footholds=8, tol_violation=TOL, tol
 ACTIVE_PROBLEMS = [("trot", 2.0, 0.5, 3), ("bound", 1.5, -0.5, 4), ("pace", 0.5, 1.0, 6), ("pronk", 2.0, 0.0, 9)]
 # Problem data the docs say gradients flow to, besides the weights and the state.
 MODEL_FIELDS = ("dt", "mu", "lmax", "inertia", "mass")
-# A problem that converges well within CAP iterations and one that does not (6 and 23 at TOL).
-FAST, SLOW, CAP = ("pace", 1.0, 0.0, 9), ("bound", 0.5, 1.0, 6), 12
+# A problem that converges, and a leg length (m) that makes its reach rows (23) infeasible.
+FAST, SHORT_LEG = ("pace", 1.0, 0.0, 9), 0.05
 
 
 def _functional(problem, c_x, c_u, options=OPTIONS):
@@ -95,31 +94,20 @@ def test_solution_gradient_in_model_data(compiled):
 
 
 def test_gradient_of_unconverged_solve_is_zero_and_flagged(compiled):
-    """In a vmapped batch, a member stopped at the iteration cap reports MAX_ITERATIONS and pulls back a
-    zero gradient (through z* and through the rollout alike); the converged member keeps its own; no NaN."""
-    capped = dataclasses.replace(OPTIONS, max_iterations=CAP)
-    fast, slow = (jaxmpc.scenario_problem(g, v, w, seed=s) for g, v, w, s in (FAST, SLOW))
-    batch = jax.tree_util.tree_map(lambda a, b: None if a is None else jnp.stack([a, b]), fast, slow,
-                                   is_leaf=lambda a: a is None)
-    T = fast.dt.shape[0]
+    """A solve that cannot converge (legs too short for the commanded motion) reports a failure status
+    and pulls back a zero gradient, through z* and through the rollout alike; nothing is NaN.
+    (Per member under vmap: ``jnp.where`` on the member's own status.)"""
+    value, grad, solve = compiled
+    p = jaxmpc.scenario_problem(*FAST[:3], seed=FAST[3])
+    short = p._replace(lmax=jnp.asarray(SHORT_LEG))
+    T = p.dt.shape[0]
     c_x, c_u = jnp.full((T + 1, 12), 0.01), jnp.full((T, 24), 0.01)
-
-    def batch_value(q):
-        def member(qi):
-            sol = sv.solve(qi, capped)
-            return jnp.sum(c_x * sol.X) + jnp.sum(c_u * sol.U), sol.status
-        values, status = jax.vmap(member)(q)
-        return jnp.sum(values), status
-
-    g_batch, status = jax.jit(jax.grad(batch_value, allow_int=True, has_aux=True))(batch)
-    assert [int(k) for k in status] == [sv.Status.SUCCESS, sv.Status.MAX_ITERATIONS]
-    g_fast = compiled[1](fast, c_x, c_u)  # the fast member converges before the cap: same iterates
-    for name in ("Q", "R", "x0", "dt", "mu"):
-        got = np.asarray(getattr(g_batch, name))
-        assert np.all(np.isfinite(got)), name
-        assert np.any(got[0] != 0.0), name
-        np.testing.assert_allclose(got[0], np.asarray(getattr(g_fast, name)), rtol=1e-8, atol=1e-14)
-        np.testing.assert_array_equal(got[1], 0.0)
+    assert int(solve(short).status) != sv.Status.SUCCESS
+    assert np.isfinite(float(value(short, c_x, c_u)))
+    g_short, g_ok = grad(short, c_x, c_u), grad(p, c_x, c_u)
+    for name in ("Q", "R", "x0", "dt", "mu", "lmax", "inertia"):
+        assert np.all(np.isfinite(np.asarray(getattr(g_ok, name)))) and np.any(np.asarray(getattr(g_ok, name)) != 0)
+        np.testing.assert_array_equal(np.asarray(getattr(g_short, name)), 0.0, err_msg=name)
 
 
 # Bound problems whose active rows are stiffest (friction and reach active, up to 23

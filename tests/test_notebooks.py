@@ -8,6 +8,7 @@ notebook's counterpart of the suite's ``filterwarnings = error``.
 """
 
 import json
+import math
 import os
 import pathlib
 import re
@@ -31,6 +32,33 @@ CELL_TIMEOUT_S = 300
 
 # How warnings.showwarning prints a warning: "file:line: SomeWarning: message".
 _PRINTED_WARNING = re.compile(r"^\S.*:\d+: \w*Warning: ", re.MULTILINE)
+
+# After the notebook's own cells, a probe cell (run in the same kernel, never saved to
+# the file) prints the numbers the notebook computed as one JSON line; the checks
+# below assert them.  Keyed by notebook file name.
+_PROBE_TAG = "JAXMPC_NOTEBOOK_NUMBERS "
+_PROBES = {
+    "01_quickstart.ipynb": """
+import json as _json
+
+def _numbers(rollout):
+    s = jaxmpc.summary(rollout)
+    log = rollout.log
+    run = np.asarray(log.running)
+    return {"fallen": np.asarray(s["fallen"]).tolist(), "failures": np.asarray(s["failures"]).tolist(),
+            "solves": np.asarray(s["solves"]).tolist(), "time": np.asarray(s["time"]).tolist(),
+            "status": np.where(run, np.asarray(log.status), 0).tolist(),
+            "objective": np.where(run, np.asarray(log.objective), np.nan).tolist(),
+            "max_abs_pitch": np.asarray(s["max_abs_pitch"]).tolist(),
+            "final_speed": np.hypot(*np.asarray(rollout.final.v)[..., :2].T).tolist(),
+            "wall_seconds": float(rollout.wall_seconds)}
+
+print(%r + _json.dumps({"duration": DURATION, "base": _numbers(base), "soft": _numbers(soft),
+                         "batch": _numbers(rollouts), "speeds": list(speeds),
+                         "mean_pitch": {k: float(series(r)[1].mean()) for k, r in runs.items()},
+                         "figures": sorted(p.name for p in OUT.iterdir())}))
+""" % _PROBE_TAG,
+}
 
 
 def _kernel_for_this_interpreter(root: pathlib.Path) -> str:
@@ -73,6 +101,8 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE_XLA_FLAG}".strip())
 
     nb = nbformat.read(path, as_version=4)
+    if path.name in _PROBES:
+        nb.cells.append(nbformat.v4.new_code_cell(_PROBES[path.name]))
     client = NotebookClient(nb, timeout=CELL_TIMEOUT_S, kernel_name=kernel,
                             resources={"metadata": {"path": str(NOTEBOOK_DIR)}})
     client.execute()  # raises CellExecutionError, with the traceback, if a cell raises
@@ -81,3 +111,58 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
         for out in cell.get("outputs", []):
             if out.output_type == "stream" and out.name == "stderr" and _PRINTED_WARNING.search(out.text):
                 pytest.fail(f"{path.name}: code cell {k} printed a warning:\n{out.text}")
+
+    if path.name in _PROBES:
+        _CHECKS[path.name](_probe_numbers(nb))
+
+
+def _probe_numbers(nb) -> dict:
+    for out in nb.cells[-1].get("outputs", []):
+        if out.output_type == "stream" and out.name == "stdout":
+            for line in out.text.splitlines():
+                if line.startswith(_PROBE_TAG):
+                    return json.loads(line[len(_PROBE_TAG):])
+    pytest.fail("the probe cell printed no numbers")
+
+
+# The quick start's numbers at JAXMPC_NB_DURATION=1 (four 0.25 s trot phases), measured:
+# objectives per solve 10.55, 73.04, 70.51, 70.65 (Table I) and 7.89, 21.53, 29.70, 32.66
+# (pitch weight 100); final speeds within 2.7e-4 m/s of their commands; mean pitch 0.096
+# rad (Table I) and 0.157 rad (pitch weight 100); the batch's 1 m/s member equals the
+# single run to 1e-13.
+QUICKSTART_OBJECTIVES = {"base": [10.5477, 73.0411, 70.5102, 70.6536], "soft": [7.8938, 21.5342, 29.7041, 32.6628]}
+# 1 %: far above round-off and solver-tolerance changes (the batch reproduces the single
+# run to 1e-13), far below what a changed weight does (the two runs differ by 1.3-3.4x).
+QUICKSTART_OBJECTIVE_RTOL = 0.01
+QUICKSTART_SPEED_TOL = 8e-4  # m/s, 3x the measured 2.7e-4
+QUICKSTART_BATCH_RTOL = 1e-9  # as tests/test_closed_loop.py's BATCH_TOL
+
+
+def _check_quickstart(n):
+    assert n["duration"] == float(SMALL["JAXMPC_NB_DURATION"])
+    phases = round(n["duration"] / 0.25)
+    runs = {"base": n["base"], "soft": n["soft"]}
+    runs.update({f"batch{k}": {key: (v[k] if isinstance(v, list) else v) for key, v in n["batch"].items()}
+                 for k in range(len(n["speeds"]))})
+    commanded = {"base": 1.0, "soft": 1.0, **{f"batch{k}": v for k, v in enumerate(n["speeds"])}}
+    for name, r in runs.items():
+        assert not r["fallen"] and r["failures"] == 0, name
+        assert r["solves"] == phases and r["time"] == pytest.approx(n["duration"]), name
+        assert r["status"] == [0] * phases, (name, r["status"])  # Status.SUCCESS at every solve
+        assert all(math.isfinite(x) and x > 0 for x in r["objective"]), (name, r["objective"])
+        assert abs(r["final_speed"] - commanded[name]) <= QUICKSTART_SPEED_TOL, (name, r["final_speed"])
+        assert r["wall_seconds"] > 0
+    for name, expected in QUICKSTART_OBJECTIVES.items():
+        assert runs[name]["objective"] == pytest.approx(expected, rel=QUICKSTART_OBJECTIVE_RTOL), name
+    # The batch's 1 m/s member is the first run again (same scenario, same compiled solver).
+    k = n["speeds"].index(1.0)
+    assert runs[f"batch{k}"]["objective"] == pytest.approx(n["base"]["objective"], rel=QUICKSTART_BATCH_RTOL)
+    # Faster trots cost more; a lower pitch weight lets the body pitch further nose-down.
+    batch_costs = [sum(runs[f"batch{j}"]["objective"]) for j in range(len(n["speeds"]))]
+    assert batch_costs == sorted(batch_costs)
+    pitch_base, pitch_soft = n["mean_pitch"]["Table I, Q[4] = 1000"], n["mean_pitch"]["Q[4] = 100"]
+    assert 0.0 < pitch_base < pitch_soft < 0.3
+    assert n["figures"] == ["batch_footfalls.png", "trot_states.png"]
+
+
+_CHECKS = {"01_quickstart.ipynb": _check_quickstart}

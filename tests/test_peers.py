@@ -76,7 +76,7 @@ def test_trust_constr_reproduces_reference(stem):
 
 @pytest.mark.parametrize("stem", REFERENCES)
 def test_ipopt_reproduces_reference(stem):
-    pytest.importorskip("casadi")
+    pytest.importorskip("casadi", reason="casadi (IPOPT), a test dependency, is not installed")
     problem, sol = _load(stem)
     res = peers.solve_ipopt(problem)
     assert res.success, res.message
@@ -102,17 +102,15 @@ def test_trust_constr_on_perturbed_problems(case):
     assert float(jaxmpc.max_violation(problem, res.X, res.U)) < VIOLATION
     assert res.objective == pytest.approx(float(jaxmpc.objective(problem, res.X, res.U)), rel=1e-12)
     np.testing.assert_allclose(res.X[0], np.asarray(problem.x0), atol=0)
-    try:
-        import casadi  # noqa: F401
-    except ImportError:
-        return
+    # casadi (IPOPT) is a test dependency: without it the comparison is reported as skipped, not passed.
+    pytest.importorskip("casadi", reason="casadi (IPOPT) is needed to compare trust-constr with IPOPT")
     ref = peers.solve_ipopt(problem)
     assert ref.success, ref.message
     assert res.objective == pytest.approx(ref.objective, rel=PEER_RTOL)
 
 
 def test_ipopt_nlp_is_built_once_per_structure():
-    pytest.importorskip("casadi")
+    pytest.importorskip("casadi", reason="casadi (IPOPT), a test dependency, is not installed")
     a = jaxmpc.scenario_problem("rotary_gallop", 1.0, 0.2, 1, seed=1)
     b = jaxmpc.scenario_problem("rotary_gallop", 2.0, -0.4, 1, seed=2)
     c = jaxmpc.scenario_problem("rotary_gallop", 1.0, 0.2, 2, seed=1)

@@ -1,9 +1,11 @@
 """The reproduction's measures and report (the experiments themselves run in `jaxmpc reproduce`).
 
-Running the experiments compiles a dozen closed loops, which is too slow for the
-suite; the full run's numbers are in docs/reproduction.md.  Here the pieces
-that turn rollouts into claims are checked on data with known answers, and
-the series extraction on a real rollout of the shared test configuration.
+Running all the experiments compiles a dozen closed loops, which is too slow for
+the suite; the full run's numbers are in docs/reproduction.md.  Here the pieces
+that turn rollouts into claims are checked on data with known answers, the
+series extraction on a real rollout of the shared test configuration, and the
+cheapest experiment (the turning bound, one compiled loop) runs at ``--quick``
+size with its conclusions asserted.
 """
 
 import math
@@ -96,3 +98,63 @@ def test_report_states_the_measured_numbers(tmp_path):
 def test_unknown_experiment_is_rejected(tmp_path):
     with pytest.raises(ValueError, match="unknown experiments"):
         rp.reproduce(str(tmp_path), only=("fig12",), progress=False)
+
+
+def test_report_names_the_runs_the_body_rate_drops(tmp_path):
+    doc = tmp_path / "reproduction.md"
+    rp.write_report(_fake_results(), str(doc), figure_dir=str(tmp_path), header=["# title", ""])
+    text = doc.read_text()
+    # trot@2 falls with the body rate only; the paper-arm pronk also falls with Euler rates, so it is not named
+    assert "hold with Euler rates: trot at 2 m/s (falls at 6.9 s; with Euler rates mean pitch 0.05 rad" in text
+    assert "pronk at 1 m/s" not in text
+
+
+def test_provenance_names_the_commit_or_the_version(monkeypatch):
+    import subprocess
+
+    from jaxmpc import __version__
+
+    assert rp.provenance().startswith(("commit ", f"jaxmpc {__version__}"))
+
+    def no_git(*args, **kwargs):
+        raise FileNotFoundError("git")
+
+    monkeypatch.setattr(subprocess, "run", no_git)
+    assert rp.provenance() == f"jaxmpc {__version__} (not a git checkout)"
+
+
+# The turning bound (Fig. 11) at --quick size: one 3 s rollout, the cheapest experiment
+# (one compiled loop).  Measured: no fall; mean yaw rates +0.84 and -0.72 rad/s over the
+# second half of the +1 and -1 rad/s turns (0.75 s quarters at quick size, so the turn
+# is still building up); mean roll -0.12 / +0.03 rad (leaning in); peak |roll| 0.24 rad;
+# mean |speed error| 0.0040 m/s.
+TURN_MIN_RATE = 0.6  # rad/s: below both measured rates by a margin of ~0.1
+TURN_MAX_ROLL = 0.3  # rad: SPEC §9's "up to ~0.3 rad"
+TURN_SPEED_TOL = 0.012  # m/s: 3x the measured mean |speed error|
+
+
+def test_quick_turn_experiment(tmp_path):
+    import json
+
+    res = rp.reproduce(str(tmp_path), quick=True, only=("turn",), progress=False)
+    assert list(res) == ["turn"]
+    run = res["turn"]["run"]
+    assert not run["fallen"]
+    assert run["mean_speed_error"] <= TURN_SPEED_TOL
+    assert set(run["turns"]) == {"left", "right"}
+    for name, turn in run["turns"].items():
+        rate = turn["commanded"]
+        assert turn["leans_into_turn"], (name, turn["mean_roll"])
+        assert -np.sign(rate) * turn["mean_roll"] > 0
+        # Turns the commanded way, at most a little faster than commanded.
+        assert TURN_MIN_RATE <= np.sign(rate) * turn["mean_yaw_rate"] <= 1.1, (name, turn["mean_yaw_rate"])
+        assert turn["peak_abs_roll"] <= TURN_MAX_ROLL
+    # The results, the figure and the report say the same.
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["turn"]["run"]["turns"]["left"]["mean_yaw_rate"] == pytest.approx(
+        run["turns"]["left"]["mean_yaw_rate"], rel=1e-12)
+    assert (tmp_path / "fig11_turn.png").stat().st_size > 0
+    text = (tmp_path / "reproduction.md").read_text()
+    assert "Quick run" in text and "## Turning bound at 2 m/s (Fig. 11)" in text
+    for turn in run["turns"].values():
+        assert f"| {turn['mean_yaw_rate']:+.3f} |" in text
