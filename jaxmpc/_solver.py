@@ -1087,6 +1087,11 @@ def _adjoint(der: _Derivatives, s, lam, var_mask, rhs) -> _Adjoint:
     return x
 
 
+def _converged(state: _State, lay: Layout):
+    """A solve with a solution map to differentiate: converged, and its layout held every slot."""
+    return (state.status == Status.SUCCESS) & ~lay.overflow
+
+
 def _bwd(options, res, cot):
     """Cotangent of the problem data: ``−(∂θ∇L)ᵀ w − (∂θ g)ᵀ y`` with ``(w, y)`` of :func:`_adjoint`.
 
@@ -1111,7 +1116,7 @@ def _bwd(options, res, cot):
 
     _, vjp = jax.vjp(conditions, problem)
     (p_bar,) = vjp((-adj.w, -adj.y))
-    usable = (state.status == Status.SUCCESS) & jnp.all(jnp.isfinite(adj.w)) & jnp.all(jnp.isfinite(adj.y))
+    usable = _converged(state, lay) & jnp.all(jnp.isfinite(adj.w)) & jnp.all(jnp.isfinite(adj.y))
     p_bar = jax.tree_util.tree_map(
         lambda x, t: None if x is None else (jnp.where(usable, x, jnp.zeros_like(x))
                                              if jnp.issubdtype(t.dtype, jnp.inexact) else None),
@@ -1151,7 +1156,7 @@ def solve(problem: Problem, options: SolverOptions = SolverOptions(), init: Gues
         # cotangent is zero (the status flags it), also along the paths that bypass z*
         # (the rollout from x̂_0, the objective), so a batch's gradient is never NaN
         # and never half of a derivative.
-        converged = (state.status == Status.SUCCESS) & ~lay.overflow
+        converged = _converged(state, lay)
         problem = jax.tree_util.tree_map(
             lambda a: jnp.where(converged, a, lax.stop_gradient(a)) if jnp.issubdtype(a.dtype, jnp.inexact) else a,
             problem)
