@@ -78,13 +78,13 @@ def measure_batch(batch: int, share: bool, chunk: int | None = 1) -> dict:
     import jax
 
     import jaxmpc
-    from jaxmpc._closed_loop import _closed_loop_batch_jit, _prepare, _replay_impl
+    from jaxmpc._experiments import closed_loop_batch_jit, prepare, replay_problems
 
     scenario = sweep(batch)
     config = jaxmpc.LoopConfig(duration=DURATION, log="summary")
-    scenario, config = _prepare(scenario, config, batched=True)
+    scenario, config = prepare(scenario, config, batched=True)
     chunk_n = batch if chunk is None else chunk
-    fn = lambda s: _closed_loop_batch_jit(s, config=config, chunk=chunk_n)  # noqa: E731
+    fn = lambda s: closed_loop_batch_jit(s, config=config, chunk=chunk_n)  # noqa: E731
     first_s, out = _timed(fn, scenario)  # compilation and one run
     times = []
     spent = 0.0
@@ -112,7 +112,7 @@ def measure_batch(batch: int, share: bool, chunk: int | None = 1) -> dict:
         # unchanged (fallen rollouts still run their frozen steps).  So the solver's time is
         # (t_loop − t_zero) · (iterations + 1) / iterations, iterations the loop's mean.
         zero_config = dataclasses.replace(config, solver=dataclasses.replace(config.solver, max_iterations=0))
-        fz = lambda s: _closed_loop_batch_jit(s, config=zero_config, chunk=chunk_n)  # noqa: E731
+        fz = lambda s: closed_loop_batch_jit(s, config=zero_config, chunk=chunk_n)  # noqa: E731
         _timed(fz, scenario)  # compile
         t_zero = float(np.median([_timed(fz, scenario)[0] for _ in range(3 if batch < 256 else 1)]))
         it = res["iterations_mean"]
@@ -121,8 +121,8 @@ def measure_batch(batch: int, share: bool, chunk: int | None = 1) -> dict:
         res["solver_share"] = res["solver_s"] / med
         if batch == 1:  # the logged problems, for IPOPT in the same loop
             full_config = dataclasses.replace(config, log="full", log_plans=True)
-            rollout = jax.block_until_ready(_closed_loop_batch_jit(scenario, config=full_config, chunk=chunk_n))
-            replay = jax.jit(jax.vmap(lambda sc, lg: _replay_impl(sc, lg, full_config)))
+            rollout = jax.block_until_ready(closed_loop_batch_jit(scenario, config=full_config, chunk=chunk_n))
+            replay = jax.jit(jax.vmap(lambda sc, lg: replay_problems(sc, lg, full_config)))
             problems, _ = jax.block_until_ready(replay(scenario, rollout.log))
             n = int(np.shape(rollout.log.time)[1])
             res["_problems"] = [jax.tree_util.tree_map(lambda a, k=k: np.asarray(a[0, k]), problems) for k in range(n)]
@@ -140,17 +140,17 @@ def _two_process_worker(core, batch, members, repeats, conn):
 
     jax.config.update("jax_enable_x64", True)
     import jaxmpc
-    from jaxmpc._closed_loop import _closed_loop_batch_jit, _prepare
+    from jaxmpc._experiments import closed_loop_batch_jit, prepare
 
     full = sweep(batch)
     scenario = jax.tree_util.tree_map(lambda a: np.asarray(a)[np.asarray(members)], full)
     config = jaxmpc.LoopConfig(duration=DURATION, log="summary")
-    scenario, config = _prepare(scenario, config, batched=True)
-    out = jax.block_until_ready(_closed_loop_batch_jit(scenario, config=config, chunk=1))
+    scenario, config = prepare(scenario, config, batched=True)
+    out = jax.block_until_ready(closed_loop_batch_jit(scenario, config=config, chunk=1))
     conn.send("ready")
     assert conn.recv() == "go"
     for _ in range(repeats):
-        out = jax.block_until_ready(_closed_loop_batch_jit(scenario, config=config, chunk=1))
+        out = jax.block_until_ready(closed_loop_batch_jit(scenario, config=config, chunk=1))
     conn.send(int(np.asarray(out.stats.fallen).sum()))
 
 

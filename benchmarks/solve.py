@@ -7,7 +7,7 @@ Run from the repository root::
 
 Sections (SPEC §11; STYLE §6):
 
-a. single-solve latency of ``jaxmpc._solver.solve`` (jitted, one problem per
+a. single-solve latency of ``jaxmpc.solve`` (jitted, one problem per
    call, every call a different problem), cold from the case-D seed and
    warm-started from the solution of a similar problem;
 b. batched throughput (``lax.map``, chunked and whole-batch ``vmap``, two processes);
@@ -201,9 +201,20 @@ def _jax():
     import jax.numpy as jnp
 
     import jaxmpc
-    from jaxmpc import _solver
+    from jaxmpc import _batching, _condensed, _interior_point, _layout, _linalg, _rollout
 
-    return jax, jnp, jaxmpc, _solver
+    class S:  # the solver's layers, as the micro-benchmarks below use them
+        Guess, SolverOptions, Status = jaxmpc.Guess, jaxmpc.SolverOptions, jaxmpc.Status
+        solve, solve_problem, required_sizes = jaxmpc.solve, jaxmpc.solve_problem, jaxmpc.required_sizes
+        map_batch = _batching.map_batch
+        layout, encode, masks = _layout.layout, _layout.encode, _layout.masks
+        cost_and_constraints, derivatives = _rollout.cost_and_constraints, _condensed.derivatives
+        initial_state, step, proximal_weights = _interior_point.initial_state, _interior_point.step, \
+            _interior_point.proximal_weights
+        newton_matrices = _interior_point.newton_matrices
+        factor = _linalg.factor
+
+    return jax, jnp, jaxmpc, S
 
 
 def n_phases_of(gait: str) -> int:
@@ -1060,8 +1071,8 @@ def sec_profile(sz: Sizes) -> dict:
 
     def setup(p):
         lay = S.layout(p, options.max_slots, options.max_footholds)
-        z0 = S._encode(S.Guess(p.xd.at[0].set(p.x0), p.uref), p, lay)
-        return lay, S._initial_state(z0, p, lay)
+        z0 = S.encode(S.Guess(p.xd.at[0].set(p.x0), p.uref), p, lay)
+        return lay, S.initial_state(z0, p, lay)
 
     lay, st = jax.jit(jax.vmap(setup))(P)
 
@@ -1088,17 +1099,18 @@ def sec_profile(sz: Sizes) -> dict:
         return 1e6 * float(np.median(times)) / PROFILE_BATCH / PROFILE_REPEATS, 1e6 * float(np.min(times)) / PROFILE_BATCH / PROFILE_REPEATS
 
     def newton_matrix(state, p, l):
-        der = S._derivatives(state.z, state.lam, p, l)
-        return S._factor(der, state.s, state.lam, S._masks(l)[0], S._proximal_weights(p, l), gn_lazy=True)[0][0].L
+        der = S.derivatives(state.z, state.lam, p, l)
+        mats = S.newton_matrices(der, state.s, state.lam, S.masks(l)[0], S.proximal_weights(p, l))
+        return S.factor(mats.exact()).L
 
     parts = [
         ("rollout (9), objective, constraints (one line-search trial)",
-         lambda state, p, l: S._cost_and_constraints(state.z, p, l)),
+         lambda state, p, l: S.cost_and_constraints(state.z, p, l)),
         ("derivatives: rollout, A_i, B_i, sensitivities, costates, gradient, Hessian",
-         lambda state, p, l: S._derivatives(state.z, state.lam, p, l)),
+         lambda state, p, l: S.derivatives(state.z, state.lam, p, l)),
         ("derivatives + Newton matrix + exact Cholesky", newton_matrix),
-        ("whole iteration (`_step`)", lambda state, p, l: S._step(state, p, l, options, options.max_iterations,
-                                                              S._proximal_weights(p, l))),
+        ("whole iteration (`step`)", lambda state, p, l: S.step(state, p, l, options, options.max_iterations,
+                                                              S.proximal_weights(p, l))),
     ]
     rows = []
     for label, fn in parts:

@@ -4,81 +4,176 @@ After Bledt, Wensing and Kim, "Policy-Regularized Model Predictive Control to
 Stabilize Diverse Quadrupedal Gaits for the MIT Cheetah".  Equation numbers in
 docstrings are the paper's; modelling choices it leaves open are fixed in
 ``docs/spec.md``.
+
+The public API is ``__all__`` (one line each in ``docs/api.md``) and the
+submodules ``jaxmpc.rotations`` and ``jaxmpc.plots``; modules whose names
+begin with ``_`` are internal.
 """
 
 from importlib.metadata import PackageNotFoundError as _PackageNotFoundError
 from importlib.metadata import version as _version
 
-from jaxmpc._closed_loop import Commands as Commands
-from jaxmpc._closed_loop import LoopConfig as LoopConfig
-from jaxmpc._closed_loop import Pushes as Pushes
-from jaxmpc._closed_loop import Rollout as Rollout
-from jaxmpc._closed_loop import RolloutStats as RolloutStats
-from jaxmpc._closed_loop import Scenario as Scenario
-from jaxmpc._closed_loop import closed_loop as closed_loop
-from jaxmpc._closed_loop import closed_loop_batch as closed_loop_batch
-from jaxmpc._closed_loop import constant_commands as constant_commands
-from jaxmpc._closed_loop import make_pushes as make_pushes
-from jaxmpc._closed_loop import ramp_commands as ramp_commands
-from jaxmpc._closed_loop import simulate as simulate
-from jaxmpc._closed_loop import simulate_batch as simulate_batch
-from jaxmpc._closed_loop import stack_scenarios as stack_scenarios
-from jaxmpc._closed_loop import standing_start as standing_start
-from jaxmpc._closed_loop import summary as summary
-from jaxmpc._exchange import FORMAT_VERSION as FORMAT_VERSION
-from jaxmpc._exchange import ProblemFile as ProblemFile
-from jaxmpc._exchange import load_problem as load_problem
-from jaxmpc._exchange import save_problem as save_problem
-from jaxmpc._gaits import GAITS as GAITS
-from jaxmpc._gaits import MAX_PHASES as MAX_PHASES
-from jaxmpc._gaits import Gait as Gait
-from jaxmpc._gaits import GaitTable as GaitTable
-from jaxmpc._gaits import Horizon as Horizon
-from jaxmpc._gaits import gait_table as gait_table
-from jaxmpc._gaits import get_gait as get_gait
-from jaxmpc._gaits import horizon as horizon
-from jaxmpc._gaits import make_gait as make_gait
+# Problem: the PR-MPC problem of eqs. (9)–(25)
+from jaxmpc._problem import Problem as Problem
+from jaxmpc._problem import build_problem as build_problem
+from jaxmpc._problem import build_problem_traced as build_problem_traced
+from jaxmpc._problem import objective as objective
+from jaxmpc._problem import max_violation as max_violation
+from jaxmpc._problem import dynamics_defects as dynamics_defects
+from jaxmpc._problem import equality_residuals as equality_residuals
+from jaxmpc._problem import inequality_residuals as inequality_residuals
+from jaxmpc._problem import EqualityResiduals as EqualityResiduals
+from jaxmpc._problem import InequalityResiduals as InequalityResiduals
+from jaxmpc._problem import seed_guess as seed_guess
+from jaxmpc._scenarios import scenario_problem as scenario_problem
+from jaxmpc._scenarios import Perturbation as Perturbation
+from jaxmpc._references import DesiredTrajectory as DesiredTrajectory
+from jaxmpc._references import desired_trajectory as desired_trajectory
+from jaxmpc._references import reference_inputs as reference_inputs
+
+# Solver
+from jaxmpc._solver import solve as solve
+from jaxmpc._solver import solve_problem as solve_problem
+from jaxmpc._solver_types import SolverOptions as SolverOptions
+from jaxmpc._solver_types import Solution as Solution
+from jaxmpc._solver_types import Guess as Guess
+from jaxmpc._solver_types import Status as Status
+from jaxmpc._layout import required_sizes as required_sizes
+from jaxmpc._batching import batch_chunk as batch_chunk
+
+# Closed loop: scenarios, the loop, experiments
+from jaxmpc._scenario import LoopConfig as LoopConfig
+from jaxmpc._scenario import Scenario as Scenario
+from jaxmpc._scenario import Commands as Commands
+from jaxmpc._scenario import Pushes as Pushes
+from jaxmpc._scenario import Rollout as Rollout
+from jaxmpc._scenario import RolloutStats as RolloutStats
+from jaxmpc._scenario import PhaseRecord as PhaseRecord
+from jaxmpc._scenario import SEEDS as SEEDS
+from jaxmpc._scenario import constant_commands as constant_commands
+from jaxmpc._scenario import ramp_commands as ramp_commands
+from jaxmpc._scenario import make_pushes as make_pushes
+from jaxmpc._scenario import standing_start as standing_start
+from jaxmpc._scenario import stack_scenarios as stack_scenarios
+from jaxmpc._loop import closed_loop as closed_loop
+from jaxmpc._loop import closed_loop_batch as closed_loop_batch
+from jaxmpc._experiments import simulate as simulate
+from jaxmpc._experiments import simulate_batch as simulate_batch
+from jaxmpc._experiments import resolve_config as resolve_config
+from jaxmpc._experiments import time_solves as time_solves
+from jaxmpc._experiments import summary as summary
+
+# Truth simulator (eqs. 1–3) and control model (eqs. 4–10)
+from jaxmpc._simulator import TruthState as TruthState
+from jaxmpc._simulator import truth_state as truth_state
+from jaxmpc._simulator import measure as measure
+from jaxmpc._simulator import vector_field as vector_field
+from jaxmpc._simulator import rk4_step as rk4_step
+from jaxmpc._simulator import simulate_division as simulate_division
+from jaxmpc._simulator import DivisionResult as DivisionResult
+from jaxmpc._simulator import apply_push as apply_push
+from jaxmpc._simulator import is_fallen as is_fallen
 from jaxmpc._model import continuous_dynamics as continuous_dynamics
 from jaxmpc._model import discrete_dynamics as discrete_dynamics
 from jaxmpc._model import split_input as split_input
 from jaxmpc._model import wrench as wrench
+
+# Gaits and parameters
+from jaxmpc._gaits import GAITS as GAITS
+from jaxmpc._gaits import Gait as Gait
+from jaxmpc._gaits import make_gait as make_gait
+from jaxmpc._gaits import get_gait as get_gait
+from jaxmpc._gaits import GaitTable as GaitTable
+from jaxmpc._gaits import gait_table as gait_table
+from jaxmpc._gaits import Horizon as Horizon
+from jaxmpc._gaits import horizon as horizon
+from jaxmpc._gaits import MAX_PHASES as MAX_PHASES
 from jaxmpc._params import Params as Params
 from jaxmpc._params import Weights as Weights
 from jaxmpc._params import hip_offsets as hip_offsets
-from jaxmpc._problem import EqualityResiduals as EqualityResiduals
-from jaxmpc._problem import InequalityResiduals as InequalityResiduals
-from jaxmpc._problem import Problem as Problem
-from jaxmpc._problem import build_problem as build_problem
-from jaxmpc._problem import build_problem_traced as build_problem_traced
-from jaxmpc._problem import dynamics_defects as dynamics_defects
-from jaxmpc._problem import equality_residuals as equality_residuals
-from jaxmpc._problem import inequality_residuals as inequality_residuals
-from jaxmpc._problem import max_violation as max_violation
-from jaxmpc._problem import objective as objective
-from jaxmpc._problem import seed_guess as seed_guess
-from jaxmpc._references import DesiredTrajectory as DesiredTrajectory
-from jaxmpc._references import desired_trajectory as desired_trajectory
-from jaxmpc._references import reference_inputs as reference_inputs
-from jaxmpc._scenarios import Perturbation as Perturbation
-from jaxmpc._scenarios import scenario_problem as scenario_problem
-from jaxmpc._solver import Guess as Guess
-from jaxmpc._solver import Solution as Solution
-from jaxmpc._solver import SolverOptions as SolverOptions
-from jaxmpc._solver import Status as Status
-from jaxmpc._solver import batch_chunk as batch_chunk
-from jaxmpc._solver import required_sizes as required_sizes
-from jaxmpc._solver import solve as solve
-from jaxmpc._solver import solve_problem as solve_problem
-from jaxmpc._simulator import DivisionResult as DivisionResult
-from jaxmpc._simulator import TruthState as TruthState
-from jaxmpc._simulator import apply_push as apply_push
-from jaxmpc._simulator import is_fallen as is_fallen
-from jaxmpc._simulator import measure as measure
-from jaxmpc._simulator import rk4_step as rk4_step
-from jaxmpc._simulator import simulate_division as simulate_division
-from jaxmpc._simulator import truth_state as truth_state
-from jaxmpc._simulator import vector_field as vector_field
+
+# Exchange format
+from jaxmpc._exchange import FORMAT_VERSION as FORMAT_VERSION
+from jaxmpc._exchange import ProblemFile as ProblemFile
+from jaxmpc._exchange import save_problem as save_problem
+from jaxmpc._exchange import load_problem as load_problem
 from jaxmpc import rotations as rotations
+
+__all__ = [
+    "Problem",
+    "build_problem",
+    "build_problem_traced",
+    "objective",
+    "max_violation",
+    "dynamics_defects",
+    "equality_residuals",
+    "inequality_residuals",
+    "EqualityResiduals",
+    "InequalityResiduals",
+    "seed_guess",
+    "scenario_problem",
+    "Perturbation",
+    "DesiredTrajectory",
+    "desired_trajectory",
+    "reference_inputs",
+    "solve",
+    "solve_problem",
+    "SolverOptions",
+    "Solution",
+    "Guess",
+    "Status",
+    "required_sizes",
+    "batch_chunk",
+    "LoopConfig",
+    "Scenario",
+    "Commands",
+    "Pushes",
+    "Rollout",
+    "RolloutStats",
+    "PhaseRecord",
+    "SEEDS",
+    "constant_commands",
+    "ramp_commands",
+    "make_pushes",
+    "standing_start",
+    "stack_scenarios",
+    "closed_loop",
+    "closed_loop_batch",
+    "simulate",
+    "simulate_batch",
+    "resolve_config",
+    "time_solves",
+    "summary",
+    "TruthState",
+    "truth_state",
+    "measure",
+    "vector_field",
+    "rk4_step",
+    "simulate_division",
+    "DivisionResult",
+    "apply_push",
+    "is_fallen",
+    "continuous_dynamics",
+    "discrete_dynamics",
+    "split_input",
+    "wrench",
+    "GAITS",
+    "Gait",
+    "make_gait",
+    "get_gait",
+    "GaitTable",
+    "gait_table",
+    "Horizon",
+    "horizon",
+    "MAX_PHASES",
+    "Params",
+    "Weights",
+    "hip_offsets",
+    "FORMAT_VERSION",
+    "ProblemFile",
+    "save_problem",
+    "load_problem",
+]
 
 try:
     __version__ = _version("jaxmpc")

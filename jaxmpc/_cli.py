@@ -67,13 +67,15 @@ def _cmd_solve(args) -> int:
     import numpy as np
 
     from jaxmpc._exchange import load_problem, save_problem
-    from jaxmpc._solver import SolverOptions, Status, _solve_jit, required_sizes
+    from jaxmpc._layout import required_sizes
+    from jaxmpc._solver import solve_jit
+    from jaxmpc._solver_types import SolverOptions, Status
 
     f = load_problem(args.file)
     slots, holds = required_sizes(f.problem)
     options = SolverOptions(max_iterations=args.max_iterations, max_slots=slots, max_footholds=holds,
                             verbose=args.verbose)
-    fn = _solve_jit  # shared with jaxmpc.solve_problem: one compilation per layout
+    fn = solve_jit  # shared with jaxmpc.solve_problem: one compilation per layout
     t0 = time.perf_counter()
     sol = jax.block_until_ready(fn(f.problem, options=options))
     compile_s = time.perf_counter() - t0
@@ -138,7 +140,8 @@ def _cmd_run(args) -> int:
     import math
     import os
 
-    from jaxmpc._closed_loop import LoopConfig, make_pushes, simulate, standing_start, summary
+    from jaxmpc._experiments import json_ready, simulate, summary
+    from jaxmpc._scenario import LoopConfig, make_pushes, standing_start
     from jaxmpc._gaits import get_gait
     from jaxmpc._plots import animate_rollout, plot_footfalls, plot_states
 
@@ -158,15 +161,7 @@ def _cmd_run(args) -> int:
     s = summary(rollout)
     os.makedirs(args.out, exist_ok=True)
 
-    def plain(v):
-        if isinstance(v, dict):
-            return {k: plain(x) for k, x in v.items()}
-        try:
-            return float(v) if not isinstance(v, bool) else v
-        except (TypeError, ValueError):
-            return str(v)
-
-    s = plain(s)
+    s = json_ready(s)
     with open(os.path.join(args.out, "summary.json"), "w") as fh:
         json.dump(s, fh, indent=2, sort_keys=True)
     width = max(len(k) for k in s)

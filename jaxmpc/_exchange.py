@@ -14,7 +14,8 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from jaxmpc._problem import Problem
+from jaxmpc._problem import Problem, problem_shapes
+from jaxmpc._validation import check_array
 
 __all__ = ["ProblemFile", "FORMAT_VERSION", "load_problem", "save_problem"]
 
@@ -45,16 +46,6 @@ class ProblemFile(NamedTuple):
     problem: Problem
     meta: dict[str, Any]
     solution: dict[str, np.ndarray] | None
-
-
-def _shapes(T: int) -> dict[str, tuple[int, ...]]:
-    return {
-        "x0": (12,), "xd": (T + 1, 12), "uref": (T, 24), "Q": (12,), "R": (24,), "QT": (12,),
-        "dt": (T,), "contact": (T, 4), "link": (T - 1, 4), "psi_d": (T,), "hips": (4, 3),
-        "footholds": (4, 3), "foothold_fixed": (4,), "m": (), "inertia": (3,), "gravity": (3,),
-        "mu": (), "lmax": (), "pref": (T, 4, 3), "commands": (T, 3), "t_nodes": (T + 1,),
-        "touchdown_rel": (T, 4), "phase_id": (T,), "arm_lag": (),
-    }
 
 
 def save_problem(path: str | os.PathLike, problem: Problem, *, meta: dict[str, Any] | None = None,
@@ -110,29 +101,23 @@ def load_problem(path: str | os.PathLike) -> ProblemFile:
         raise ValueError(f"problem file {os.fspath(path)!r} lacks keys: {', '.join(missing)}")
     if arrays["dt"].ndim != 1 or arrays["dt"].size < 2:
         raise ValueError(f"key 'dt' must be a 1-D array of at least 2 stages, got shape {arrays['dt'].shape}")
-    shapes = _shapes(arrays["dt"].shape[0])
+    shapes = problem_shapes(arrays["dt"].shape[0])
     dtype = jnp.asarray(0.0).dtype
     fields = {}
     for name in Problem._fields:
         key = _KEY.get(name, name)
         if key not in arrays:
             continue
-        value = arrays[key]
-        if value.shape != shapes[key]:
-            raise ValueError(f"key {key!r} must have shape {shapes[key]}, got {value.shape}")
-        if key in _BOOL:
-            fields[name] = jnp.asarray(value.astype(bool))
-        elif key == "phase_id":
-            fields[name] = jnp.asarray(value.astype(np.int32))
+        value, label = arrays[key], f"key {key!r}"
+        if key in _BOOL or key == "phase_id":
+            check_array(label, value, shapes[name], finite=False)
+            fields[name] = jnp.asarray(value.astype(bool if key in _BOOL else np.int32))
         else:
+            # check_array would read a string array of digits as numbers; a file must store numbers.
             if not np.issubdtype(value.dtype, np.number):
-                raise ValueError(f"key {key!r} must be numeric, got dtype {value.dtype}")
-            bad = ~np.isfinite(value) if key not in _NAN_OK else np.isinf(value)
-            if np.any(bad):
-                raise ValueError(f"key {key!r} must be finite")
+                raise ValueError(f"{label} must be numeric, got dtype {value.dtype}")
+            check_array(label, value, shapes[name], allow_nan=key in _NAN_OK, nonneg=key == "dt")
             fields[name] = jnp.asarray(value, dtype)
-    if np.any(arrays["dt"] < 0):
-        raise ValueError("key 'dt' must be non-negative")
     problem = Problem(**fields)
     used = {_KEY.get(n, n) for n in Problem._fields}
     meta = {k: (v.item() if v.shape == () else v) for k, v in arrays.items()

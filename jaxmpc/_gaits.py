@@ -33,6 +33,7 @@ __all__ = [
     "get_gait",
     "horizon",
     "make_gait",
+    "node_times",
 ]
 
 #: Rows of a :class:`GaitTable`: 4 touchdowns + 4 lift-offs + the cycle start.
@@ -236,6 +237,11 @@ def gait_table(gait: str | Gait) -> GaitTable:
     )
 
 
+def node_times(dt):
+    """``t`` (T+1,): node times ``t_i = Σ_{k<i} Δt_k`` of a horizon with step sizes ``dt`` (T,)."""
+    return jnp.concatenate([jnp.zeros(1, dt.dtype), jnp.cumsum(dt)])
+
+
 def horizon(table: GaitTable, phase_index, *, n_phases: int, divisions: int) -> Horizon:
     """Encode the next ``n_phases`` phases from ``phase_index`` as T = N·K stages.
 
@@ -269,7 +275,7 @@ def horizon(table: GaitTable, phase_index, *, n_phases: int, divisions: int) -> 
     dt = jnp.where(valid, dur[hp] / k[hp], 0.0)
     div = s - first_stage[hp]
     contact = con[hp] & valid[:, None]
-    t_nodes = jnp.concatenate([jnp.zeros(1, dt.dtype), jnp.cumsum(dt)])
+    t_nodes = node_times(dt)
 
     # Touchdown of the stance each stage belongs to: the time since the foot
     # last touched down follows from the gait timing alone.

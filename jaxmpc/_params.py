@@ -17,6 +17,8 @@ import math
 import jax
 import numpy as np
 
+from jaxmpc._validation import check_array, check_type, is_traced
+
 __all__ = ["Params", "Weights", "hip_offsets", "validate_params", "validate_weights"]
 
 
@@ -89,9 +91,7 @@ def _table_i_q() -> np.ndarray:
 
 def _table_i_r() -> np.ndarray:
     # (R_r, R_f) per foot, repeated for the four feet in input order (r_1, f_1, …).
-    out = np.tile(np.array([350.0, 350.0, 350.0, 0.25, 0.25, 0.001]), 4)
-    out.setflags(write=False)
-    return out
+    return _vec(*np.tile([350.0, 350.0, 350.0, 0.25, 0.25, 0.001], 4))
 
 
 @jax.tree_util.register_dataclass
@@ -118,56 +118,35 @@ class Weights:
         return self.Q if self.QT is None else self.QT
 
 
-def _finite_positive(name: str, value, *, allow_zero: bool = False) -> None:
-    arr = np.asarray(value, dtype=np.float64)
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    if allow_zero:
-        if np.any(arr < 0):
-            raise ValueError(f"{name} must be non-negative, got {value!r}")
-    elif np.any(arr <= 0):
-        raise ValueError(f"{name} must be positive, got {value!r}")
-
-
 def validate_params(params: Params) -> Params:
     """Check a concrete :class:`Params` and raise ``ValueError`` naming the bad field.
 
     Only concrete (non-traced) parameters are checked; traced ones pass through.
     """
-    if not isinstance(params, Params):
-        raise ValueError(f"params must be a jaxmpc.Params, got {type(params).__name__}")
-    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(params)):
+    check_type("params", params, Params, "jaxmpc.Params")
+    if is_traced(params):
         return params
     for name in ("mass", "body_width", "body_length", "lmax", "lmax_mpc", "mu", "z0",
                  "fall_height", "fall_angle"):
-        value = getattr(params, name)
-        if np.shape(value) != ():
-            raise ValueError(f"params.{name} must be a scalar, got shape {np.shape(value)}")
-        _finite_positive(f"params.{name}", value)
-    if np.shape(params.inertia) != (3,):
-        raise ValueError(f"params.inertia must have shape (3,), got {np.shape(params.inertia)}")
-    _finite_positive("params.inertia", params.inertia)
-    if np.shape(params.gravity) != (3,):
-        raise ValueError(f"params.gravity must have shape (3,), got {np.shape(params.gravity)}")
-    g = np.asarray(params.gravity, dtype=np.float64)
-    if not np.all(np.isfinite(g)) or math.isclose(float(np.linalg.norm(g)), 0.0):
-        raise ValueError(f"params.gravity must be finite and non-zero, got {params.gravity!r}")
-    if np.shape(params.arm_lag) != () or not 0.0 <= float(params.arm_lag) <= 1.0:
-        raise ValueError(f"params.arm_lag must be a scalar in [0, 1], got {params.arm_lag!r}")
+        check_array(f"params.{name}", getattr(params, name), (), positive=True)
+    check_array("params.inertia", params.inertia, (3,), positive=True)
+    g = check_array("params.gravity", params.gravity, (3,))
+    if math.isclose(float(np.linalg.norm(g)), 0.0):
+        raise ValueError("params.gravity must be non-zero")
+    arm_lag = float(check_array("params.arm_lag", params.arm_lag, ()))
+    if not 0.0 <= arm_lag <= 1.0:
+        raise ValueError(f"params.arm_lag must be in [0, 1], got {params.arm_lag!r}")
     return params
 
 
 def validate_weights(weights: Weights) -> Weights:
     """Check shapes and signs of concrete :class:`Weights`; raise ``ValueError``."""
-    if not isinstance(weights, Weights):
-        raise ValueError(f"weights must be a jaxmpc.Weights, got {type(weights).__name__}")
-    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(weights)):
+    check_type("weights", weights, Weights, "jaxmpc.Weights")
+    if is_traced(weights):
         return weights
     for name, shape in (("Q", (12,)), ("R", (24,)), ("QT", (12,))):
         value = getattr(weights, name)
         if value is None and name == "QT":
             continue
-        if np.shape(value) != shape:
-            raise ValueError(f"weights.{name} must have shape {shape}, got {np.shape(value)}")
-        _finite_positive(f"weights.{name}", value, allow_zero=True)
+        check_array(f"weights.{name}", value, shape, nonneg=True)
     return weights

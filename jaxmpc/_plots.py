@@ -1,9 +1,13 @@
-"""Plots of closed-loop rollouts: states, footfalls (paper Fig. 5) and a GIF of the body.
+"""Plots of closed-loop rollouts: states, footfalls (paper Fig. 5), a GIF of the body, and the
+reproduction's figures (SPEC §9: Figs. 6, 7, 10 and 11).
 
-Every function takes a :class:`~jaxmpc._closed_loop.Rollout` simulated with
-``log="full"`` (``index=`` picks one member of a batched rollout) and writes
-one file.  Figures are built on :class:`matplotlib.figure.Figure` with the
-Agg canvas directly: no pyplot, no backend switch, no global state.
+The rollout plots take a :class:`~jaxmpc.Rollout` simulated with
+``log="full"`` (``index=`` picks one member of a batched rollout); the
+reproduction's figures take what :mod:`jaxmpc._reproduce` measured from such
+rollouts (:func:`trajectory`, :func:`touchdown_footholds` and the time series
+built from them).  Every plot writes one file.  Figures are built on
+:class:`matplotlib.figure.Figure` with the Agg canvas directly: no pyplot, no
+backend switch, no global state.
 
 Conventions as in the library (SPEC §1): SI units, world frame x forward,
 y left, z up; Euler angles Z-Y-X ``(roll, pitch, yaw)``; legs FR, FL, HR, HL.
@@ -14,17 +18,37 @@ from __future__ import annotations
 import os
 from typing import Mapping, Sequence
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 from matplotlib.animation import FuncAnimation, PillowWriter
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from jaxmpc._params import Params
+from jaxmpc._rotations import quat_to_rot, rot_to_euler
 
-__all__ = ["plot_states", "plot_footfalls", "animate_rollout"]
+__all__ = [
+    "plot_states",
+    "plot_footfalls",
+    "animate_rollout",
+    "plot_series",
+    "plot_case_footsteps",
+    "plot_case_times",
+    "rollout_member",
+    "trajectory",
+    "touchdown_footholds",
+]
 
 LEGS = ("FR", "FL", "HR", "HL")
 _LEG_COLORS = ("tab:red", "tab:blue", "tab:orange", "tab:green")
+_DPI = 100  # of every saved image but the GIF (animate_rollout's dpi=)
+_GRID_LW = 0.3  # grid line width, points
+_REFERENCE_LW = 0.9  # dashed desired or commanded values, points
+_ZERO_LW = 0.6  # the zero line of plot_series' angle panel, points
+_FOOTHOLD_ALPHA = 0.6  # opacity of the touchdown markers
+_BAR_WIDTH = 0.2  # of one case's bar in plot_case_times; gaits are 1 apart
+_BAR_CAPSIZE = 3  # error-bar caps, points
 
 
 def _figure(**kwargs) -> Figure:
@@ -33,10 +57,8 @@ def _figure(**kwargs) -> Figure:
     return fig
 
 
-def _member(tree, index):
+def rollout_member(tree, index):
     """One rollout of a (possibly batched) rollout, as numpy arrays."""
-    import jax
-
     batched = np.ndim(tree.stats.fallen) > 0
     if batched and index is None:
         raise ValueError("a batched rollout needs index= to pick one member")
@@ -47,41 +69,43 @@ def _member(tree, index):
 
 
 def _log(rollout, index):
-    r = _member(rollout, index)
+    r = rollout_member(rollout, index)
     if r.log is None:
         raise ValueError("plots need a rollout simulated with LoopConfig(log='full')")
     return r
 
 
-def _quat_to_rot(q):
-    w, x, y, z = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+# The library's rotations (jax.numpy, one quaternion at a time), over (n, 4) quaternions.
+_rotation_matrices = jax.jit(jax.vmap(quat_to_rot))
+_euler_angles = jax.jit(jax.vmap(lambda q: rot_to_euler(quat_to_rot(q))))
 
 
-def _euler(q):
-    R = _quat_to_rot(q)
-    roll = np.arctan2(R[..., 2, 1], R[..., 2, 2])
-    pitch = np.arctan2(-R[..., 2, 0], np.hypot(R[..., 0, 0], R[..., 1, 0]))
-    yaw = np.arctan2(R[..., 1, 0], R[..., 0, 0])
-    return np.stack([roll, pitch, yaw], -1)
+def _as_numpy(fn, q):
+    """``fn`` of (n, 4) quaternions in the default float precision, as a writable numpy array."""
+    return np.array(fn(jnp.asarray(np.asarray(q))), dtype=np.float64)
 
 
-def _trajectory(r):
-    """Time series at t = 0 and every division end while running."""
+def trajectory(r):
+    """Time series at t = 0 and every division end while running.
+
+    Args:
+        r: one full-log rollout (numpy arrays, e.g. from :func:`rollout_member`).
+
+    Returns:
+        ``(t, p, v, euler, v_d)``: times (s), CoM position (m) and velocity (m/s),
+        Z-Y-X Euler angles ``(roll, pitch, yaw)`` (rad, yaw unwrapped) and the
+        desired velocity (m/s), one row a sample.
+    """
     log = r.log
     run = np.asarray(log.running)
     K = log.division_time.shape[1]
-    keep = np.repeat(run, K)
-    t = np.concatenate([[0.0], log.division_time.reshape(-1)[keep]])
-    p = np.concatenate([r.initial.p[None], log.states.p.reshape(-1, 3)[keep]])
-    v = np.concatenate([r.initial.v[None], log.states.v.reshape(-1, 3)[keep]])
-    q = np.concatenate([r.initial.q[None], log.states.q.reshape(-1, 4)[keep]])
-    v_d = np.concatenate([log.desired_velocity[:1, 0], log.desired_velocity.reshape(-1, 3)[keep]])
-    euler = _euler(q)
+    keep = np.concatenate([[True], np.repeat(run, K)])  # t = 0, then every division while running
+    t = np.concatenate([[0.0], log.division_time.reshape(-1)])[keep]
+    p = np.concatenate([r.initial.p[None], log.states.p.reshape(-1, 3)])[keep]
+    v = np.concatenate([r.initial.v[None], log.states.v.reshape(-1, 3)])[keep]
+    q = np.concatenate([r.initial.q[None], log.states.q.reshape(-1, 4)])
+    v_d = np.concatenate([log.desired_velocity[:1, 0], log.desired_velocity.reshape(-1, 3)])[keep]
+    euler = _as_numpy(_euler_angles, q)[keep]  # all of the log: one shape, one compilation, per loop layout
     euler[:, 2] = np.unwrap(euler[:, 2])
     return t, p, v, euler, v_d
 
@@ -94,7 +118,7 @@ def plot_states(rollout, path, *, index=None, params: Params | None = None, titl
     is the solve's ψ_d,0 at each phase start.
 
     Args:
-        rollout: a full-log :class:`~jaxmpc._closed_loop.Rollout`.
+        rollout: a full-log :class:`~jaxmpc.Rollout`.
         path: output image file (format from the extension, e.g. ``.png``).
         index: member of a batched rollout.
         params: parameters for z0 (default Table II).
@@ -105,7 +129,7 @@ def plot_states(rollout, path, *, index=None, params: Params | None = None, titl
     """
     r = _log(rollout, index)
     z0 = float((Params() if params is None else params).z0)
-    t, p, v, euler, v_d = _trajectory(r)
+    t, p, v, euler, v_d = trajectory(r)
     dt = np.diff(t, prepend=t[0])
     p_d = p[0, :2] + np.cumsum(v_d[:, :2] * dt[:, None], axis=0)
     run = np.asarray(r.log.running)
@@ -118,9 +142,9 @@ def plot_states(rollout, path, *, index=None, params: Params | None = None, titl
     for k, c in enumerate(("tab:blue", "tab:orange", "tab:green")):
         axes[0, 0].plot(t, p[:, k], color=c, label=f"{labels[k]}")
         desired = p_d[:, k] if k < 2 else np.full_like(t, z0)
-        axes[0, 0].plot(t, desired, color=c, ls="--", lw=0.9)
+        axes[0, 0].plot(t, desired, color=c, ls="--", lw=_REFERENCE_LW)
         axes[0, 1].plot(t, v[:, k], color=c, label=f"v{labels[k]}")
-        axes[0, 1].plot(t, v_d[:, k], color=c, ls="--", lw=0.9)
+        axes[0, 1].plot(t, v_d[:, k], color=c, ls="--", lw=_REFERENCE_LW)
     axes[0, 0].set_ylabel("position (m)")
     axes[0, 1].set_ylabel("velocity (m/s)")
     speed = np.hypot(v[:, 0], v[:, 1])
@@ -138,7 +162,7 @@ def plot_states(rollout, path, *, index=None, params: Params | None = None, titl
     axes[2, 1].step(t_ph, yaw_d, where="post", ls="--", label="desired yaw ψ_d,0")
     axes[2, 1].set_ylabel("yaw (rad)")
     for ax in axes.flat:
-        ax.grid(True, lw=0.3)
+        ax.grid(True, lw=_GRID_LW)
         ax.legend(fontsize=7, loc="best")
     for ax in axes[-1]:
         ax.set_xlabel("time (s)")
@@ -147,11 +171,11 @@ def plot_states(rollout, path, *, index=None, params: Params | None = None, titl
             ax.axvline(float(r.stats.fall_time), color="r", lw=1.0)
     if title:
         fig.suptitle(title)
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=_DPI)
     return os.fspath(path)
 
 
-def _touchdowns(r):
+def touchdown_footholds(r):
     """(leg, x, y) of every touchdown while running, relative to the CoM in the heading frame."""
     log = r.log
     contact = np.asarray(log.contact, dtype=bool)
@@ -167,6 +191,14 @@ def _touchdowns(r):
                 d = np.asarray(log.footholds[n, j, :2]) - com[:2]
                 out.append((j, c * d[0] + s * d[1], -s * d[0] + c * d[1]))
     return out
+
+
+def _scatter_footholds(ax, points, *, size, labelled):
+    """Touchdown footholds ``(leg, x, y)`` as markers of ``size`` (points²), one colour a leg."""
+    for j, color in enumerate(_LEG_COLORS):
+        pts = np.array([(x, y) for leg, x, y in points if leg == j]).reshape(-1, 2)
+        ax.scatter(pts[:, 0], pts[:, 1], s=size, alpha=_FOOTHOLD_ALPHA, color=color,
+                   label=LEGS[j] if labelled else None)
 
 
 def plot_footfalls(rollouts, path, *, labels: Sequence[str] | None = None, params: Params | None = None,
@@ -205,10 +237,7 @@ def plot_footfalls(rollouts, path, *, labels: Sequence[str] | None = None, param
     axes = np.atleast_1d(fig.subplots(1, len(items), squeeze=False)[0])
     for ax, (r, idx), label in zip(axes, items, labels):
         m = _log(r, idx)
-        points = _touchdowns(m)
-        for j in range(4):
-            pts = np.array([(x, y) for leg, x, y in points if leg == j]).reshape(-1, 2)
-            ax.scatter(pts[:, 0], pts[:, 1], s=10, alpha=0.6, color=_LEG_COLORS[j], label=LEGS[j])
+        _scatter_footholds(ax, touchdown_footholds(m), size=10, labelled=True)
         ax.scatter(hips[:, 0], hips[:, 1], marker="x", color="k", s=40, label="hips")
         ax.plot([hx, hx, -hx, -hx, hx], [hy, -hy, -hy, hy, hy], color="k", lw=0.6)
         ax.scatter([0.0], [0.0], marker="+", color="k", s=60)
@@ -216,9 +245,9 @@ def plot_footfalls(rollouts, path, *, labels: Sequence[str] | None = None, param
         ax.set_xlabel("forward (m)")
         ax.set_ylabel("left (m)")
         ax.set_title(label)
-        ax.grid(True, lw=0.3)
+        ax.grid(True, lw=_GRID_LW)
         ax.legend(fontsize=7, loc="upper right")
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=_DPI)
     return os.fspath(path)
 
 
@@ -266,6 +295,7 @@ def animate_rollout(rollout, path, *, index=None, params: Params | None = None, 
         for k in range(K):
             frames.append((n, k))
     frames = frames[::stride] or [(0, 0)]
+    rotations = _as_numpy(_rotation_matrices, [log.states.q[n, k] for n, k in frames])
 
     import mpl_toolkits.mplot3d  # noqa: F401  (registers the 3d projection)
 
@@ -276,7 +306,7 @@ def animate_rollout(rollout, path, *, index=None, params: Params | None = None, 
         n, k = frames[i]
         ax.cla()
         p = np.asarray(log.states.p[n, k])
-        R = _quat_to_rot(log.states.q[n, k])
+        R = rotations[i]
         world, edges = _box_edges(p, R, length, width, body_height)
         for a, b in edges:
             ax.plot(*zip(world[a], world[b]), color="k", lw=1.2)
@@ -305,4 +335,96 @@ def animate_rollout(rollout, path, *, index=None, params: Params | None = None, 
 
     anim = FuncAnimation(fig, draw, frames=len(frames), blit=False, cache_frame_data=False)
     anim.save(path, writer=PillowWriter(fps=fps), dpi=dpi)
+    return os.fspath(path)
+
+
+# ---------------------------------------------------------------------------
+# Figures of the reproduction (SPEC §9)
+# ---------------------------------------------------------------------------
+
+
+def plot_series(series, top, bottom, path, *, title: str, reference=None) -> str:
+    """Two panels against time: ``top`` keys of ``series`` as they are, ``bottom`` keys in degrees (Figs. 10–11).
+
+    Args:
+        series: mapping with times ``"t"`` (s) and the keys named in ``top``
+            and ``bottom``, e.g. :func:`jaxmpc._reproduce.division_series`.
+        top: keys drawn on the upper panel.
+        bottom: keys of angles (rad) drawn on the lower panel, in degrees.
+        path: output image file.
+        title: figure title.
+        reference: ``(t, values, label)`` drawn dashed on the upper panel.
+
+    Returns:
+        ``path``.
+    """
+    fig = _figure(figsize=(9, 5.5), layout="constrained")
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    for key in top:
+        ax1.plot(series["t"], series[key], label=key.replace("_", " "))
+    if reference is not None:
+        ax1.plot(reference[0], reference[1], ls="--", color="k", lw=_REFERENCE_LW, label=reference[2])
+    for key in bottom:
+        ax2.plot(series["t"], np.degrees(series[key]), label=f"{key} (deg)")
+    ax2.axhline(0.0, color="k", lw=_ZERO_LW)
+    ax2.set_xlabel("time (s)")
+    for ax in (ax1, ax2):
+        ax.grid(True, lw=_GRID_LW)
+        ax.legend(fontsize=8)
+    fig.suptitle(title)
+    fig.savefig(path, dpi=_DPI)
+    return os.fspath(path)
+
+
+def plot_case_footsteps(touchdowns, path, *, gaits: Sequence[str], cases: Sequence[str]) -> str:
+    """Footholds at touchdown of every Table III case, a row a gait and a column a case (Fig. 6).
+
+    Args:
+        touchdowns: ``{(gait, case): [(leg, x, y), ...]}`` as from :func:`touchdown_footholds`.
+        path: output image file.
+        gaits: the rows, in order.
+        cases: the columns, in order.
+
+    Returns:
+        ``path``.
+    """
+    fig = _figure(figsize=(13, 3.3 * len(gaits)), layout="constrained")
+    axes = fig.subplots(len(gaits), len(cases), squeeze=False)
+    for row, g in enumerate(gaits):
+        for col, case in enumerate(cases):
+            ax = axes[row, col]
+            _scatter_footholds(ax, touchdowns[(g, case)], size=8, labelled=False)
+            ax.set_title(f"{g}, case {case}", fontsize=9)
+            ax.set_aspect("equal", adjustable="datalim")
+            ax.grid(True, lw=_GRID_LW)
+    fig.suptitle("footholds relative to the CoM at touchdown (heading frame, m), Table III cases")
+    fig.savefig(path, dpi=_DPI)
+    return os.fspath(path)
+
+
+def plot_case_times(results, path, *, gaits: Sequence[str], cases: Sequence[str]) -> str:
+    """Solve time, mean ± std, of every Table III case: a group of bars a gait (Fig. 7).
+
+    Args:
+        results: ``{"<gait>/<case>": {"solve_ms_mean": ..., "solve_ms_std": ...}}`` (ms).
+        path: output image file.
+        gaits: the groups, in order.
+        cases: the bars of a group, in order.
+
+    Returns:
+        ``path``.
+    """
+    fig = _figure(figsize=(9, 4), layout="constrained")
+    ax = fig.subplots()
+    centre = (len(cases) - 1) / 2  # the bars of a gait straddle its tick
+    for k, case in enumerate(cases):
+        means = [results[f"{g}/{case}"]["solve_ms_mean"] for g in gaits]
+        stds = [results[f"{g}/{case}"]["solve_ms_std"] for g in gaits]
+        ax.bar(np.arange(len(gaits)) + (k - centre) * _BAR_WIDTH, means, _BAR_WIDTH, yerr=stds,
+               capsize=_BAR_CAPSIZE, label=f"case {case}")
+    ax.set_xticks(np.arange(len(gaits)), gaits)
+    ax.set_ylabel("solve time (ms), mean ± std")
+    ax.legend()
+    ax.grid(True, axis="y", lw=_GRID_LW)
+    fig.savefig(path, dpi=_DPI)
     return os.fspath(path)

@@ -37,6 +37,7 @@ from jaxmpc._model import discrete_dynamics, split_input
 from jaxmpc._params import Params, Weights, hip_offsets, validate_params, validate_weights
 from jaxmpc._references import desired_trajectory, reference_inputs
 from jaxmpc._rotations import rot_z
+from jaxmpc._validation import check_array, check_int, check_type
 
 __all__ = [
     "EqualityResiduals",
@@ -49,7 +50,9 @@ __all__ = [
     "inequality_residuals",
     "max_violation",
     "objective",
+    "problem_shapes",
     "seed_guess",
+    "validate_problem",
 ]
 
 
@@ -308,18 +311,6 @@ def build_problem_traced(x0, footholds, table: GaitTable, phase_index, commands,
     )
 
 
-def _check_array(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a numeric array of shape {shape}") from None
-    if arr.shape != shape:
-        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite (got NaN or inf)")
-    return arr
-
-
 def build_problem(x0, footholds, gait: str | Gait, phase_index: int = 0, commands=(0.0, 0.0, 0.0), *,
                   yaw_d0: float | None = None, params: Params | None = None,
                   weights: Weights | None = None, n_phases: int | None = None,
@@ -350,27 +341,65 @@ def build_problem(x0, footholds, gait: str | Gait, phase_index: int = 0, command
     gait = get_gait(gait)
     params = validate_params(Params() if params is None else params)
     weights = validate_weights(Weights() if weights is None else weights)
-    n_phases = gait.n_phases if n_phases is None else n_phases
-    if not isinstance(n_phases, (int, np.integer)) or n_phases < 1:
-        raise ValueError(f"n_phases must be a positive integer, got {n_phases!r}")
-    if not isinstance(divisions, (int, np.integer)) or divisions < 1:
-        raise ValueError(f"divisions must be a positive integer, got {divisions!r}")
+    n_phases = check_int("n_phases", gait.n_phases if n_phases is None else n_phases, low=1)
+    divisions = check_int("divisions", divisions, low=1)
     table = gait_table(gait)
-    if not isinstance(phase_index, (int, np.integer)) or not 0 <= phase_index < int(table.n_phases):
-        raise ValueError(f"phase_index must be an integer in [0, {int(table.n_phases)}) for gait "
-                         f"{gait.name!r}, got {phase_index!r}")
-    x0 = _check_array("x0", x0, (12,))
-    footholds = _check_array("footholds", footholds, (4, 3))
-    T = n_phases * divisions
-    cmd = np.asarray(commands, dtype=np.float64)
-    if cmd.shape not in ((3,), (T, 3)):
-        raise ValueError(f"commands must have shape (3,) or ({T}, 3), got {cmd.shape}")
-    _check_array("commands", cmd, cmd.shape)
-    yaw_d0 = float(x0[5]) if yaw_d0 is None else float(_check_array("yaw_d0", yaw_d0, ()))
+    # The caller's own phase_index goes on to the builder: its type picks the traced dtype.
+    check_int(f"phase_index for gait {gait.name!r}", phase_index, low=0, high=int(table.n_phases) - 1)
+    x0 = check_array("x0", x0, (12,))
+    footholds = check_array("footholds", footholds, (4, 3))
+    cmd = check_array("commands", commands, (3,) if _ndim(commands) < 2 else (n_phases * divisions, 3))
+    yaw_d0 = float(x0[5]) if yaw_d0 is None else float(check_array("yaw_d0", yaw_d0, ()))
     dtype = jnp.asarray(0.0).dtype
     return _build_jit(jnp.asarray(x0, dtype), jnp.asarray(footholds, dtype), table, phase_index,
                       jnp.asarray(cmd, dtype), jnp.asarray(yaw_d0, dtype), params, weights,
-                      n_phases=int(n_phases), divisions=int(divisions))
+                      n_phases=n_phases, divisions=divisions)
+
+
+def _ndim(value) -> int:
+    # A ragged sequence has no ndim; call it 1-D so check_array names it.
+    try:
+        return np.ndim(value)
+    except ValueError:
+        return 1
 
 
 _build_jit = jax.jit(build_problem_traced, static_argnames=("n_phases", "divisions"))
+
+
+def problem_shapes(n_stages: int) -> dict[str, tuple[int, ...]]:
+    """The shape of every :class:`Problem` field for ``n_stages`` stages, without batch axes."""
+    T = n_stages
+    return {
+        "x0": (12,), "xd": (T + 1, 12), "uref": (T, 24), "Q": (12,), "R": (24,), "QT": (12,),
+        "dt": (T,), "contact": (T, 4), "link": (T - 1, 4), "psi_d": (T,), "hips": (4, 3),
+        "footholds": (4, 3), "fixed": (4,), "mass": (), "inertia": (3,), "gravity": (3,), "mu": (),
+        "lmax": (), "pref": (T, 4, 3), "commands": (T, 3), "t_nodes": (T + 1,), "touchdown_rel": (T, 4),
+        "phase_id": (T,), "arm_lag": (),
+    }
+
+
+# Only fields without a default are checked: the others may be None, and pref
+# and touchdown_rel hold NaN for swing stages by design.
+_REQUIRED_FIELDS = tuple(f for f in Problem._fields if f not in Problem._field_defaults)
+
+
+def validate_problem(problem: Problem, *, name: str = "problem") -> None:
+    """Check a concrete (possibly batched) :class:`Problem` before it reaches the solver.
+
+    Every required field must have its shape with the batch axes of ``dt``
+    in front, and be finite; ``dt`` needs at least 2 stages and must be
+    non-negative.  Traced fields have their shapes checked only.
+
+    Raises:
+        ValueError: naming the field as ``{name}.{field}``.
+    """
+    check_type(name, problem, Problem, "jaxmpc.Problem")
+    dt_shape = np.shape(problem.dt)
+    if len(dt_shape) < 1 or dt_shape[-1] < 2:
+        raise ValueError(f"{name}.dt must have at least 2 stages, got shape {dt_shape}")
+    batch, shapes = dt_shape[:-1], problem_shapes(dt_shape[-1])
+    for field in _REQUIRED_FIELDS:
+        # dt keeps the sign-only check solve_problem has always made of it.
+        check_array(f"{name}.{field}", getattr(problem, field), batch + shapes[field],
+                    finite=field != "dt", nonneg=field == "dt")

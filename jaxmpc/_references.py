@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxmpc._gaits import GaitTable, Horizon
-from jaxmpc._rotations import rot_z
+from jaxmpc._rotations import rot_z, rotate_xy
 
 __all__ = [
     "DesiredTrajectory",
@@ -43,11 +43,6 @@ class DesiredTrajectory(NamedTuple):
     yaw_rate: jnp.ndarray
 
 
-def _rot2(a):
-    c, s = jnp.cos(a), jnp.sin(a)
-    return jnp.array([[c, -s], [s, c]])
-
-
 def desired_trajectory(p0_xy, yaw0, commands, dt, z0) -> DesiredTrajectory:
     """Integrate the commanded motion exactly over the horizon (SPEC §5).
 
@@ -72,7 +67,7 @@ def desired_trajectory(p0_xy, yaw0, commands, dt, z0) -> DesiredTrajectory:
         pos, yaw = carry
         v_b, w, h = inp
         half = 0.5 * w * h
-        disp = h * jnp.sinc(half / jnp.pi) * (_rot2(yaw + half) @ v_b)
+        disp = h * jnp.sinc(half / jnp.pi) * rotate_xy(yaw + half, v_b)
         return (pos + disp, yaw + w * h), (pos, yaw)
 
     (pos_t, yaw_t), (pos, yaw) = jax.lax.scan(step, (jnp.asarray(p0_xy), jnp.asarray(yaw0)), (vb, rate, dt))
@@ -80,7 +75,7 @@ def desired_trajectory(p0_xy, yaw0, commands, dt, z0) -> DesiredTrajectory:
     yaw = jnp.concatenate([yaw, yaw_t[None]])
     vb_n = jnp.concatenate([vb, vb[-1:]], axis=0)
     rate_n = jnp.concatenate([rate, rate[-1:]])
-    vel_xy = jax.vmap(lambda a, v: _rot2(a) @ v)(yaw, vb_n)
+    vel_xy = rotate_xy(yaw, vb_n)
     n_nodes = pos.shape[0]
     zeros = jnp.zeros(n_nodes)
     position = jnp.stack([pos[:, 0], pos[:, 1], jnp.full(n_nodes, z0)], axis=-1)
@@ -117,7 +112,7 @@ def reference_footholds(hz: Horizon, table: GaitTable, desired: DesiredTrajector
     node = jnp.clip(hz.touchdown_node, 0, None)  # (T, 4)
     p_c0 = desired.position[node][..., :2]  # (T, 4, 2)
     v_d = desired.velocity[node][..., :2]
-    hip_w = jax.vmap(jax.vmap(lambda a, h: _rot2(a) @ h))(desired.yaw[node], jnp.broadcast_to(hips[:, :2], node.shape + (2,)))
+    hip_w = rotate_xy(desired.yaw[node], jnp.broadcast_to(hips[:, :2], node.shape + (2,)))
     gain = jnp.sqrt(z0 / jnp.linalg.norm(gravity))
     ts = jnp.asarray(table.stance)[None, :, None]
     p_xy = p_c0 + hip_w + 0.5 * ts * v_d + gain * (v_measured[None, None, :2] - v_d)

@@ -27,21 +27,20 @@ from typing import Any, Callable, NamedTuple
 import jax
 import numpy as np
 
-from jaxmpc._closed_loop import (
-    LoopConfig,
-    Rollout,
-    make_pushes,
-    ramp_commands,
-    simulate,
-    simulate_batch,
-    stack_scenarios,
-    standing_start,
-    summary,
-    time_solves,
-)
+from jaxmpc._experiments import json_ready, simulate, simulate_batch, summary, time_solves
+from jaxmpc._scenario import LoopConfig, Rollout, make_pushes, ramp_commands, stack_scenarios, standing_start
 from jaxmpc._gaits import GAITS
 from jaxmpc._params import LEVER_ARMS
-from jaxmpc._plots import _figure, _member, _touchdowns, _trajectory, plot_footfalls, plot_states
+from jaxmpc._plots import (
+    plot_case_footsteps,
+    plot_case_times,
+    plot_footfalls,
+    plot_series,
+    plot_states,
+    rollout_member,
+    touchdown_footholds,
+    trajectory,
+)
 
 __all__ = ["EXPERIMENTS", "reproduce"]
 
@@ -58,10 +57,11 @@ SPEED_TOL = 0.05  # m/s: mean |speed error| after the first second, for a gait t
 IPOPT_ITERATIONS = {"A": 28, "B": 26, "C": 19, "D": 6}  # SPEC §9, trot, measured with IPOPT
 SOLVE_REPEATS = 3  # each case-experiment solve re-run alone this many times; the best time counts
 CASE_GAITS = ("trot", "bound", "rotary_gallop")
+CASES = ("A", "B", "C", "D")  # Table III's seeds
 RAMP_STEADY = 2.0  # s: the ramp's steady state is measured over its last this many seconds
 
 
-class Sizes(NamedTuple):
+class ExperimentSizes(NamedTuple):
     """Durations of the experiments, s (full size, or ``quick`` for a smoke run)."""
 
     gaits: float
@@ -73,8 +73,8 @@ class Sizes(NamedTuple):
     turn: float
 
 
-FULL = Sizes(gaits=20.0, cases=5.0, push=6.0, push_time=2.0, ramp=12.0, ramp_end=10.0, turn=12.0)
-QUICK = Sizes(gaits=2.0, cases=1.0, push=3.0, push_time=1.0, ramp=2.5, ramp_end=2.0, turn=3.0)
+FULL = ExperimentSizes(gaits=20.0, cases=5.0, push=6.0, push_time=2.0, ramp=12.0, ramp_end=10.0, turn=12.0)
+QUICK = ExperimentSizes(gaits=2.0, cases=1.0, push=3.0, push_time=1.0, ramp=2.5, ramp_end=2.0, turn=3.0)
 
 
 def _n_phases(gait: str) -> int:
@@ -87,31 +87,13 @@ def _with_arm(scenario, lag: float):
 
 def _split(rollout: Rollout, n: int) -> list[Rollout]:
     """Members of a batched rollout (numpy arrays)."""
-    return [_member(rollout, b) for b in range(n)]
+    return [rollout_member(rollout, b) for b in range(n)]
 
 
 def _batch(scenarios, config: LoopConfig) -> list[Rollout]:
     if len(scenarios) == 1:
         return [jax.tree_util.tree_map(np.asarray, simulate(scenarios[0], config)._replace(wall_seconds=None))]
     return _split(simulate_batch(stack_scenarios(scenarios), config), len(scenarios))
-
-
-def _plain(value):
-    """JSON-friendly copy of a summary value."""
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, str):
-        return value
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    try:
-        return float(value)
-    except (TypeError, ValueError):
-        return str(value)
 
 
 # ---------------------------------------------------------------------------
@@ -128,7 +110,7 @@ def division_series(rollout: Rollout) -> dict[str, np.ndarray]:
         ``yaw_rate`` (world z rate, rad/s, by differencing yaw), ``speed`` (m/s)
         and ``desired_speed`` (m/s), starting at t = 0.
     """
-    t, _, v, euler, v_d = _trajectory(rollout)
+    t, _, v, euler, v_d = trajectory(rollout)
     speed = np.hypot(v[:, 0], v[:, 1])
     desired = np.hypot(v_d[:, 0], v_d[:, 1])
     rate = np.gradient(euler[:, 2], t) if t.size > 1 else np.zeros_like(t)
@@ -169,7 +151,7 @@ def _gait_runs() -> list[tuple[str, float]]:
     return runs + [("trot", 2.0), ("bound", 2.0), ("rotary_gallop", 2.0), ("stand", 1.0)]
 
 
-def _exp_gaits(sizes: Sizes, out: str, log: Callable) -> dict:
+def _exp_gaits(sizes: ExperimentSizes, out: str, log: Callable) -> dict:
     runs = _gait_runs()
     results: dict[str, Any] = {}
     members: dict[tuple, Rollout] = {}
@@ -204,11 +186,11 @@ def _exp_gaits(sizes: Sizes, out: str, log: Callable) -> dict:
     return {"runs": results, "figures": ["fig5_footfalls.png", "fig5_footfalls_all.png"]}
 
 
-def _exp_cases(sizes: Sizes, out: str, log: Callable) -> dict:
+def _exp_cases(sizes: ExperimentSizes, out: str, log: Callable) -> dict:
     results: dict[str, Any] = {}
     touchdowns: dict[tuple, list] = {}
     for g in CASE_GAITS:
-        for case in ("A", "B", "C", "D"):
+        for case in CASES:
             scenario = standing_start(g, 1.0)
             config = LoopConfig(n_phases=_n_phases(g), duration=sizes.cases, seed=case)
             r = jax.tree_util.tree_map(np.asarray, simulate(scenario, config))
@@ -222,15 +204,15 @@ def _exp_cases(sizes: Sizes, out: str, log: Callable) -> dict:
                 "iterations_std": float(np.std(its)), "solve_ms_mean": 1e3 * float(np.mean(times)),
                 "solve_ms_std": 1e3 * float(np.std(times)), "solve_ms_median": 1e3 * float(np.median(times)),
             }
-            touchdowns[(g, case)] = _touchdowns(r)
+            touchdowns[(g, case)] = touchdown_footholds(r)
             log(f"cases: {g} case {case}: {np.mean(its):.1f} iterations, {1e3 * np.mean(times):.2f} ms per solve"
                 + (", fell" if s["fallen"] else ""))
-    _plot_case_footsteps(touchdowns, os.path.join(out, "fig6_case_footsteps.png"))
-    _plot_case_times(results, os.path.join(out, "fig7_case_solve_times.png"))
+    plot_case_footsteps(touchdowns, os.path.join(out, "fig6_case_footsteps.png"), gaits=CASE_GAITS, cases=CASES)
+    plot_case_times(results, os.path.join(out, "fig7_case_solve_times.png"), gaits=CASE_GAITS, cases=CASES)
     return {"runs": results, "figures": ["fig6_case_footsteps.png", "fig7_case_solve_times.png"]}
 
 
-def _exp_push(sizes: Sizes, out: str, log: Callable) -> dict:
+def _exp_push(sizes: ExperimentSizes, out: str, log: Callable) -> dict:
     keys, scenarios = [], []
     for speed in (0.0, 0.5, 1.0):
         for phase in (0, 1):
@@ -259,7 +241,7 @@ def _exp_push(sizes: Sizes, out: str, log: Callable) -> dict:
     return {"runs": results, "figures": ["fig8_push_footsteps.png", "fig9_push_states.png"]}
 
 
-def _ramp_measures(r: Rollout, sizes: Sizes) -> dict:
+def _ramp_measures(r: Rollout, sizes: ExperimentSizes) -> dict:
     s = summary(r)
     series = division_series(r)
     late = series["t"] >= sizes.ramp - RAMP_STEADY
@@ -273,7 +255,7 @@ def _ramp_measures(r: Rollout, sizes: Sizes) -> dict:
     }
 
 
-def _exp_ramp(sizes: Sizes, out: str, log: Callable) -> dict:
+def _exp_ramp(sizes: ExperimentSizes, out: str, log: Callable) -> dict:
     commands = ramp_commands([0.0, sizes.ramp_end], [0.0, 1.0])
     scenario = standing_start("trot", 0.0, commands=commands)
     paper, midpoint = _batch([scenario, _with_arm(scenario, LEVER_ARMS["midpoint"])],
@@ -281,8 +263,8 @@ def _exp_ramp(sizes: Sizes, out: str, log: Callable) -> dict:
     result = _ramp_measures(paper, sizes)
     result["midpoint"] = _ramp_measures(midpoint, sizes)
     log(f"ramp: steady pitch {result['steady_pitch_deg']:.1f} deg, peak roll {result['peak_roll_deg']:.2f} deg")
-    _plot_series(division_series(paper), ("speed", "desired_speed"), ("pitch", "roll"),
-                 os.path.join(out, "fig10_ramp.png"), title="trot, command ramped 0 → 1 m/s")
+    plot_series(division_series(paper), ("speed", "desired_speed"), ("pitch", "roll"),
+                os.path.join(out, "fig10_ramp.png"), title="trot, command ramped 0 → 1 m/s")
     return {"run": result, "figures": ["fig10_ramp.png"]}
 
 
@@ -296,7 +278,7 @@ def _turn_schedule(duration: float):
     return ramp_commands(times, values), [(q + settle, 2 * q, +1.0), (3 * q + settle, duration, -1.0)]
 
 
-def _exp_turn(sizes: Sizes, out: str, log: Callable) -> dict:
+def _exp_turn(sizes: ExperimentSizes, out: str, log: Callable) -> dict:
     commands, windows = _turn_schedule(sizes.turn)
     scenario = standing_start("bound", 2.0, commands=commands)
     r = jax.tree_util.tree_map(np.asarray, simulate(scenario, LoopConfig(duration=sizes.turn)))
@@ -316,71 +298,15 @@ def _exp_turn(sizes: Sizes, out: str, log: Callable) -> dict:
     result = {"fallen": bool(s["fallen"]), "mean_speed_error": float(s["mean_speed_error"]), "turns": turns}
     log("turn: " + ", ".join(f"{k} {v['mean_yaw_rate']:+.2f} rad/s, roll {v['mean_roll']:+.3f}"
                              for k, v in turns.items()))
-    _plot_series(series, ("yaw_rate",), ("roll",), os.path.join(out, "fig11_turn.png"),
-                 title="bound 2 m/s, yaw-rate commands +1 / −1 rad/s",
-                 reference=(np.asarray(commands.times), np.asarray(commands.values)[:, 2], "commanded yaw rate"))
+    plot_series(series, ("yaw_rate",), ("roll",), os.path.join(out, "fig11_turn.png"),
+                title="bound 2 m/s, yaw-rate commands +1 / −1 rad/s",
+                reference=(np.asarray(commands.times), np.asarray(commands.values)[:, 2], "commanded yaw rate"))
     return {"run": result, "figures": ["fig11_turn.png"]}
 
 
 _RUNNERS = {"gaits": _exp_gaits, "cases": _exp_cases, "push": _exp_push, "ramp": _exp_ramp, "turn": _exp_turn}
 # Relative cost, for the progress bar's ETA (measured: the gait table and cases dominate).
 _WEIGHT = {"gaits": 6.0, "cases": 6.0, "push": 1.5, "ramp": 1.0, "turn": 1.0}
-
-
-# ---------------------------------------------------------------------------
-# Figures specific to the reproduction
-# ---------------------------------------------------------------------------
-
-
-def _plot_series(series, top, bottom, path, *, title, reference=None):
-    fig = _figure(figsize=(9, 5.5), layout="constrained")
-    ax1, ax2 = fig.subplots(2, 1, sharex=True)
-    for key in top:
-        ax1.plot(series["t"], series[key], label=key.replace("_", " "))
-    if reference is not None:
-        ax1.plot(reference[0], reference[1], ls="--", color="k", lw=0.9, label=reference[2])
-    for key in bottom:
-        ax2.plot(series["t"], np.degrees(series[key]), label=f"{key} (deg)")
-    ax2.axhline(0.0, color="k", lw=0.6)
-    ax2.set_xlabel("time (s)")
-    for ax in (ax1, ax2):
-        ax.grid(True, lw=0.3)
-        ax.legend(fontsize=8)
-    fig.suptitle(title)
-    fig.savefig(path, dpi=100)
-
-
-def _plot_case_footsteps(touchdowns, path):
-    colors = ("tab:red", "tab:blue", "tab:orange", "tab:green")
-    fig = _figure(figsize=(13, 3.3 * len(CASE_GAITS)), layout="constrained")
-    axes = fig.subplots(len(CASE_GAITS), 4, squeeze=False)
-    for row, g in enumerate(CASE_GAITS):
-        for col, case in enumerate("ABCD"):
-            ax = axes[row, col]
-            for j in range(4):
-                pts = np.array([(x, y) for leg, x, y in touchdowns[(g, case)] if leg == j]).reshape(-1, 2)
-                ax.scatter(pts[:, 0], pts[:, 1], s=8, alpha=0.6, color=colors[j])
-            ax.set_title(f"{g}, case {case}", fontsize=9)
-            ax.set_aspect("equal", adjustable="datalim")
-            ax.grid(True, lw=0.3)
-    fig.suptitle("footholds relative to the CoM at touchdown (heading frame, m), Table III cases")
-    fig.savefig(path, dpi=100)
-
-
-def _plot_case_times(results, path):
-    fig = _figure(figsize=(9, 4), layout="constrained")
-    ax = fig.subplots()
-    width = 0.2
-    for k, case in enumerate("ABCD"):
-        means = [results[f"{g}/{case}"]["solve_ms_mean"] for g in CASE_GAITS]
-        stds = [results[f"{g}/{case}"]["solve_ms_std"] for g in CASE_GAITS]
-        ax.bar(np.arange(len(CASE_GAITS)) + (k - 1.5) * width, means, width, yerr=stds, capsize=3,
-               label=f"case {case}")
-    ax.set_xticks(np.arange(len(CASE_GAITS)), CASE_GAITS)
-    ax.set_ylabel("solve time (ms), mean ± std")
-    ax.legend()
-    ax.grid(True, axis="y", lw=0.3)
-    fig.savefig(path, dpi=100)
 
 
 # ---------------------------------------------------------------------------
@@ -414,22 +340,20 @@ def _body_rate_falls(runs) -> str:
         f"{_fmt(runs[f'{g}@{v:g}/paper']['max_abs_pitch'], 2)} rad)" for g, v in fell) + ".")
 
 
+def _gait_cells(run) -> str:
+    """Outcome, speed error, max roll / pitch and mean pitch of a gait run, as table cells."""
+    return (f"{_outcome(run)} | {_fmt(run['mean_speed_error'])} | {_fmt(run['max_abs_roll'], 2)} / "
+            f"{_fmt(run['max_abs_pitch'], 2)} | {_fmt(run['mean_pitch'], 2)}")
+
+
+def _table_head(columns) -> list[str]:
+    return ["| " + " | ".join(columns) + " |", "|" + " --- |" * len(columns)]
+
+
 def _report_gaits(res) -> list[str]:
     runs = res["runs"]
-    lines = ["## Gaits with one weight set (Fig. 5)", "",
-             "Paper: one set of Table I weights stabilises every gait; the issue asks 20 s without a fall at "
-             "1 m/s for every gait, and at 2 m/s for trot, bound and rotary gallop, with mean |speed error| "
-             f"≤ {SPEED_TOL} m/s after the first second.", "",
-             "| gait | speed (m/s) | paper arm (eq. 9) | speed error | max roll / pitch (rad) | mean pitch (rad) "
-             "| midpoint arm | speed error | max roll / pitch (rad) | mean pitch (rad) |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for g, v in _gait_runs():
-        a, b = runs[f"{g}@{v:g}/paper"], runs[f"{g}@{v:g}/midpoint"]
-        lines.append(
-            f"| {g} | {v:g} | {_outcome(a)} | {_fmt(a['mean_speed_error'])} | "
-            f"{_fmt(a['max_abs_roll'], 2)} / {_fmt(a['max_abs_pitch'], 2)} | {_fmt(a['mean_pitch'], 2)} | "
-            f"{_outcome(b)} | {_fmt(b['mean_speed_error'])} | {_fmt(b['max_abs_roll'], 2)} / "
-            f"{_fmt(b['max_abs_pitch'], 2)} | {_fmt(b['mean_pitch'], 2)} |")
+    lines = [f"| {g} | {v:g} | {_gait_cells(runs[f'{g}@{v:g}/paper'])} | "
+             f"{_gait_cells(runs[f'{g}@{v:g}/midpoint'])} |" for g, v in _gait_runs()]
     n_runs = len(_gait_runs())
     held = {name: sum(not runs[f"{g}@{v:g}/{name}"]["fallen"] for g, v in _gait_runs()) for name in VARIANTS}
     lines += ["", f"Without a fall: {held['paper']} of {n_runs} runs with the paper's arm, "
@@ -449,59 +373,35 @@ def _report_gaits(res) -> list[str]:
               "both columns above). SPEC §3 originally worded it as the body rate ᴮω; the two agree at zero "
               "roll and pitch. Away from zero pitch the body rate's yaw component enters the model as roll rate, "
               "and the loop's roll mode can grow from round-off. " + _body_rate_falls(runs)
-              + " The same runs with the body rate (`angular_rate=\"body\"`, paper arm):", "",
-              "| gait | speed (m/s) | body rate | speed error | max roll / pitch (rad) | mean pitch (rad) |",
-              "| --- | --- | --- | --- | --- | --- |"]
-    for g, v in _gait_runs():
-        c = runs[f"{g}@{v:g}/body"]
-        lines.append(f"| {g} | {v:g} | {_outcome(c)} | {_fmt(c['mean_speed_error'])} | "
-                     f"{_fmt(c['max_abs_roll'], 2)} / {_fmt(c['max_abs_pitch'], 2)} | {_fmt(c['mean_pitch'], 2)} |")
-    lines += ["", f"Without a fall: {held['body']} of {n_runs} runs with the body rate.", "",
-              "![footfalls](fig5_footfalls.png)", "", "![footfalls, all gaits](fig5_footfalls_all.png)", ""]
-    return lines
+              + " The same runs with the body rate (`angular_rate=\"body\"`, paper arm):", ""]
+    lines += _table_head(_GAIT_COLUMNS[:2] + ("body rate",) + _GAIT_COLUMNS[3:6])
+    lines += [f"| {g} | {v:g} | {_gait_cells(runs[f'{g}@{v:g}/body'])} |" for g, v in _gait_runs()]
+    return lines + ["", f"Without a fall: {held['body']} of {n_runs} runs with the body rate.", "",
+                    "![footfalls](fig5_footfalls.png)", "", "![footfalls, all gaits](fig5_footfalls_all.png)", ""]
 
 
 def _report_cases(res) -> list[str]:
     runs = res["runs"]
-    lines = ["## Table III: seeds A–D (Figs. 6–7)", "",
-             "Paper: case D (seed f_ref and r_ref, R of Table I) is the fastest and least variable in every "
-             "gait; case A fell. SPEC §9 measured IPOPT iterations on the trot: "
-             + ", ".join(f"{k} {v}" for k, v in IPOPT_ITERATIONS.items())
-             + ", and case A did not fall with IPOPT. Every solve below uses its case's seed (no warm start); "
-             f"A–C set R = 0. Solve times: each solve re-run alone, best of {SOLVE_REPEATS} repeats; mean ± std "
-             "over the run's solves.", "",
-             "| gait | case | outcome | solves | failed solves | iterations mean ± std | solve ms mean ± std |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines = []
     for g in CASE_GAITS:
-        for case in "ABCD":
+        for case in CASES:
             r = runs[f"{g}/{case}"]
             out = f"falls at {r['fall_time']:.1f} s" if r["fallen"] else "no fall"
             lines.append(f"| {g} | {case} | {out} | {r['solves']} | {r['failures']} | "
                          f"{r['iterations_mean']:.1f} ± {r['iterations_std']:.1f} | "
                          f"{r['solve_ms_mean']:.2f} ± {r['solve_ms_std']:.2f} |")
-    fastest = {g: min("ABCD", key=lambda c: runs[f"{g}/{c}"]["solve_ms_mean"]) for g in CASE_GAITS}
-    steadiest = {g: min("ABCD", key=lambda c: runs[f"{g}/{c}"]["solve_ms_std"]) for g in CASE_GAITS}
-    lines += ["", "Fastest case per gait: " + ", ".join(f"{g} {c}" for g, c in fastest.items())
-              + "; least variable: " + ", ".join(f"{g} {c}" for g, c in steadiest.items()) + ".", "",
-              "![case footsteps](fig6_case_footsteps.png)", "", "![case solve times](fig7_case_solve_times.png)",
-              ""]
-    return lines
+    fastest = {g: min(CASES, key=lambda c: runs[f"{g}/{c}"]["solve_ms_mean"]) for g in CASE_GAITS}
+    steadiest = {g: min(CASES, key=lambda c: runs[f"{g}/{c}"]["solve_ms_std"]) for g in CASE_GAITS}
+    return lines + ["", "Fastest case per gait: " + ", ".join(f"{g} {c}" for g, c in fastest.items())
+                    + "; least variable: " + ", ".join(f"{g} {c}" for g, c in steadiest.items()) + ".", "",
+                    "![case footsteps](fig6_case_footsteps.png)", "",
+                    "![case solve times](fig7_case_solve_times.png)", ""]
 
 
 def _report_push(res) -> list[str]:
-    runs = res["runs"]
-    lines = ["## Push recovery (Figs. 8–9)", "",
-             "Paper: the trot recovers from `J = (−23.1, 8.25, 0)` N s. SPEC §9: with the reach margin it "
-             "recovers from 0, 0.5 and 1.0 m/s pushed in either phase, peak roll about 0.5 rad. Recovered "
-             f"means no fall and |speed error| below {RECOVERY_SPEED} m/s from at most {RECOVERY_TIME:g} s "
-             "after the push on.", "",
-             f"| speed (m/s) | pushed at phase | recovered | speed error < {RECOVERY_SPEED:g} m/s after (s) | "
-             "peak roll (rad) | peak pitch (rad) | reach events |", "| --- | --- | --- | --- | --- | --- | --- |"]
-    for r in runs.values():
-        lines.append(f"| {r['speed']:g} | {r['phase']} | {_fmt(r['recovered'])} | {_fmt(r['recovery_s'], 2)} | "
-                     f"{r['peak_roll']:.2f} | {r['peak_pitch']:.2f} | {r['reach_events']} |")
-    lines += ["", "![push footsteps](fig8_push_footsteps.png)", "", "![push states](fig9_push_states.png)", ""]
-    return lines
+    return [f"| {r['speed']:g} | {r['phase']} | {_fmt(r['recovered'])} | {_fmt(r['recovery_s'], 2)} | "
+            f"{r['peak_roll']:.2f} | {r['peak_pitch']:.2f} | {r['reach_events']} |" for r in res["runs"].values()
+            ] + ["", "![push footsteps](fig8_push_footsteps.png)", "", "![push states](fig9_push_states.png)", ""]
 
 
 def _report_ramp(res) -> list[str]:
@@ -516,10 +416,7 @@ def _report_ramp(res) -> list[str]:
              lambda x: f"{x['steady_peak_roll_deg']:.2f}")]
     transient = r["steady_peak_roll_deg"] < 0.9 * r["peak_roll_deg"]
     follows_pitch = m["peak_roll_deg"] < 0.5 * r["peak_roll_deg"]
-    return (["## Acceleration to 1 m/s (Fig. 10)", "",
-            "Paper: the trot tracks a ramp to 1 m/s; pitch settles near 5° nose-down, roll within about 1°.", "",
-            "| measure | paper | measured | midpoint arm |", "| --- | --- | --- | --- |"]
-            + [f"| {name} | {paper} | {cell(r)} | {cell(m)} |" for name, paper, cell in rows]
+    return ([f"| {name} | {paper} | {cell(r)} | {cell(m)} |" for name, paper, cell in rows]
             + ["",
                "The steady pitch is the lever-arm artefact of SPEC §3 (compare the midpoint-arm column); the "
                "paper's ≈ 5° is the same effect. "
@@ -532,17 +429,11 @@ def _report_ramp(res) -> list[str]:
 
 def _report_turn(res) -> list[str]:
     r = res["run"]
-    lines = ["## Turning bound at 2 m/s (Fig. 11)", "",
-             "Paper: the bound tracks left and right turns and rolls into them (SPEC §9: up to ~0.3 rad).", "",
-             "| turn | commanded yaw rate (rad/s) | mean yaw rate (rad/s) | mean roll (rad) | peak roll (rad) | "
-             "leans into the turn |", "| --- | --- | --- | --- | --- | --- |"]
-    for name, t in r["turns"].items():
-        lines.append(f"| {name} | {t['commanded']:+.1f} | {t['mean_yaw_rate']:+.3f} | {t['mean_roll']:+.3f} | "
-                     f"{t['peak_abs_roll']:.3f} | {_fmt(t['leans_into_turn'])} |")
-    lines += ["", f"Fell: {_fmt(r['fallen'])}; mean |speed error| after 1 s {r['mean_speed_error']:.4f} m/s. "
-              "Yaw rate is the world-z rate of the body (differenced yaw at division ends) averaged over the "
-              "second half of each turn.", "", "![turn](fig11_turn.png)", ""]
-    return lines
+    lines = [f"| {name} | {t['commanded']:+.1f} | {t['mean_yaw_rate']:+.3f} | {t['mean_roll']:+.3f} | "
+             f"{t['peak_abs_roll']:.3f} | {_fmt(t['leans_into_turn'])} |" for name, t in r["turns"].items()]
+    return lines + ["", f"Fell: {_fmt(r['fallen'])}; mean |speed error| after 1 s {r['mean_speed_error']:.4f} m/s. "
+                    "Yaw rate is the world-z rate of the body (differenced yaw at division ends) averaged over the "
+                    "second half of each turn.", "", "![turn](fig11_turn.png)", ""]
 
 
 def provenance() -> str:
@@ -572,8 +463,53 @@ def provenance() -> str:
         return f"jaxmpc {__version__} (not a git checkout)"
 
 
-_REPORTS = {"gaits": _report_gaits, "cases": _report_cases, "push": _report_push, "ramp": _report_ramp,
-            "turn": _report_turn}
+_GAIT_COLUMNS = ("gait", "speed (m/s)", "paper arm (eq. 9)", "speed error", "max roll / pitch (rad)",
+                 "mean pitch (rad)", "midpoint arm", "speed error", "max roll / pitch (rad)", "mean pitch (rad)")
+
+
+class _Section(NamedTuple):
+    """A section of the report: what the paper (and SPEC) claim, then the table and text measured here."""
+
+    title: str
+    claim: str
+    columns: tuple[str, ...]
+    body: Callable[[dict], list[str]]  # experiment result -> the table's rows and what follows them
+
+
+_SECTIONS = {
+    "gaits": _Section(
+        "Gaits with one weight set (Fig. 5)",
+        "Paper: one set of Table I weights stabilises every gait; the issue asks 20 s without a fall at "
+        "1 m/s for every gait, and at 2 m/s for trot, bound and rotary gallop, with mean |speed error| "
+        f"≤ {SPEED_TOL} m/s after the first second.", _GAIT_COLUMNS, _report_gaits),
+    "cases": _Section(
+        "Table III: seeds A–D (Figs. 6–7)",
+        "Paper: case D (seed f_ref and r_ref, R of Table I) is the fastest and least variable in every "
+        "gait; case A fell. SPEC §9 measured IPOPT iterations on the trot: "
+        + ", ".join(f"{k} {v}" for k, v in IPOPT_ITERATIONS.items())
+        + ", and case A did not fall with IPOPT. Every solve below uses its case's seed (no warm start); "
+        f"A–C set R = 0. Solve times: each solve re-run alone, best of {SOLVE_REPEATS} repeats; mean ± std "
+        "over the run's solves.",
+        ("gait", "case", "outcome", "solves", "failed solves", "iterations mean ± std", "solve ms mean ± std"),
+        _report_cases),
+    "push": _Section(
+        "Push recovery (Figs. 8–9)",
+        "Paper: the trot recovers from `J = (−23.1, 8.25, 0)` N s. SPEC §9: with the reach margin it "
+        "recovers from 0, 0.5 and 1.0 m/s pushed in either phase, peak roll about 0.5 rad. Recovered "
+        f"means no fall and |speed error| below {RECOVERY_SPEED} m/s from at most {RECOVERY_TIME:g} s "
+        "after the push on.",
+        ("speed (m/s)", "pushed at phase", "recovered", f"speed error < {RECOVERY_SPEED:g} m/s after (s)",
+         "peak roll (rad)", "peak pitch (rad)", "reach events"), _report_push),
+    "ramp": _Section(
+        "Acceleration to 1 m/s (Fig. 10)",
+        "Paper: the trot tracks a ramp to 1 m/s; pitch settles near 5° nose-down, roll within about 1°.",
+        ("measure", "paper", "measured", "midpoint arm"), _report_ramp),
+    "turn": _Section(
+        "Turning bound at 2 m/s (Fig. 11)",
+        "Paper: the bound tracks left and right turns and rolls into them (SPEC §9: up to ~0.3 rad).",
+        ("turn", "commanded yaw rate (rad/s)", "mean yaw rate (rad/s)", "mean roll (rad)", "peak roll (rad)",
+         "leans into the turn"), _report_turn),
+}
 
 
 def write_report(results: dict, path: str, *, figure_dir: str, header: list[str]) -> str:
@@ -582,7 +518,9 @@ def write_report(results: dict, path: str, *, figure_dir: str, header: list[str]
     lines = list(header)
     for name in EXPERIMENTS:
         if name in results:
-            block = _REPORTS[name](results[name])
+            section = _SECTIONS[name]
+            block = [f"## {section.title}", "", section.claim, ""] + _table_head(section.columns)
+            block += section.body(results[name])
             if rel != ".":
                 block = [line.replace("](fig", f"]({rel}/fig") for line in block]
             lines += block
@@ -655,5 +593,5 @@ def reproduce(out: str, *, quick: bool = False, only: tuple[str, ...] | None = N
     doc = os.path.join(out, "reproduction.md") if doc is None else doc
     write_report(results, doc, figure_dir=out, header=header)
     with open(os.path.join(out, "results.json"), "w") as fh:
-        json.dump(_plain(results), fh, indent=2, sort_keys=True)
+        json.dump(json_ready(results), fh, indent=2, sort_keys=True)
     return results

@@ -28,6 +28,8 @@ import jax.numpy as jnp
 
 __all__ = [
     "skew",
+    "safe_norm",
+    "rotate_xy",
     "rot_x",
     "rot_y",
     "rot_z",
@@ -59,10 +61,16 @@ def _safe_sqrt_positive(x2, positive):
     return jnp.where(positive, jnp.sqrt(safe), jnp.zeros_like(x2))
 
 
-def _safe_norm(x):
-    """Euclidean norm of a vector, with gradient 0 (not NaN) at ``x = 0``."""
-    x2 = jnp.sum(x * x)
+def safe_norm(x):
+    """Euclidean norm over the last axis, with gradient 0 (not NaN) at ``x = 0``."""
+    x2 = jnp.sum(x * x, axis=-1)
     return _safe_sqrt_positive(x2, x2 > 0)
+
+
+def rotate_xy(a, v):
+    """``v`` (..., 2) rotated by the angle ``a`` about z: ``R_z(a)`` on horizontal vectors, elementwise."""
+    c, s = jnp.cos(a), jnp.sin(a)
+    return jnp.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], axis=-1)
 
 
 def skew(v):
@@ -85,57 +93,30 @@ def skew(v):
     )
 
 
-def _vee(m):
-    """Inverse of :func:`skew` applied to the skew part's entries: ``(m21, m02, m10)``."""
-    return jnp.stack([m[2, 1], m[0, 2], m[1, 0]])
+def _axis_rotation(a, axis: int):
+    """Rotation by ``a`` (rad) about coordinate axis ``axis`` (0, 1, 2 = x, y, z), right-handed."""
+    c, s = jnp.cos(a), jnp.sin(a)
+    one, zero = jnp.ones_like(c), jnp.zeros_like(c)
+    j, k = (axis + 1) % 3, (axis + 2) % 3  # the plane rotated: e_j → c e_j + s e_k
+    rows = [[zero, zero, zero] for _ in range(3)]
+    rows[axis][axis] = one
+    rows[j][j], rows[j][k], rows[k][j], rows[k][k] = c, -s, s, c
+    return jnp.stack([jnp.stack(r) for r in rows])
 
 
 def rot_x(a):
-    """Rotation about the x axis.
-
-    Args:
-        a: () angle, rad.
-
-    Returns:
-        (3, 3) rotation matrix ``Rx(a)``.
-    """
-    c, s = jnp.cos(a), jnp.sin(a)
-    one, zero = jnp.ones_like(c), jnp.zeros_like(c)
-    return jnp.stack(
-        [jnp.stack([one, zero, zero]), jnp.stack([zero, c, -s]), jnp.stack([zero, s, c])]
-    )
+    """Rotation about the x axis: (3, 3) ``Rx(a)`` for an angle ``a`` () in rad."""
+    return _axis_rotation(a, 0)
 
 
 def rot_y(a):
-    """Rotation about the y axis.
-
-    Args:
-        a: () angle, rad.
-
-    Returns:
-        (3, 3) rotation matrix ``Ry(a)``.
-    """
-    c, s = jnp.cos(a), jnp.sin(a)
-    one, zero = jnp.ones_like(c), jnp.zeros_like(c)
-    return jnp.stack(
-        [jnp.stack([c, zero, s]), jnp.stack([zero, one, zero]), jnp.stack([-s, zero, c])]
-    )
+    """Rotation about the y axis: (3, 3) ``Ry(a)`` for an angle ``a`` () in rad."""
+    return _axis_rotation(a, 1)
 
 
 def rot_z(a):
-    """Rotation about the z axis.
-
-    Args:
-        a: () angle, rad.
-
-    Returns:
-        (3, 3) rotation matrix ``Rz(a)``.
-    """
-    c, s = jnp.cos(a), jnp.sin(a)
-    one, zero = jnp.ones_like(c), jnp.zeros_like(c)
-    return jnp.stack(
-        [jnp.stack([c, -s, zero]), jnp.stack([s, c, zero]), jnp.stack([zero, zero, one])]
-    )
+    """Rotation about the z axis: (3, 3) ``Rz(a)`` for an angle ``a`` () in rad."""
+    return _axis_rotation(a, 2)
 
 
 def euler_to_rot(euler):
@@ -166,7 +147,7 @@ def rot_to_euler(R):
     """
     R = jnp.asarray(R)
     roll = jnp.arctan2(R[2, 1], R[2, 2])
-    pitch = jnp.arctan2(-R[2, 0], _safe_norm(jnp.stack([R[0, 0], R[1, 0]])))
+    pitch = jnp.arctan2(-R[2, 0], safe_norm(jnp.stack([R[0, 0], R[1, 0]])))
     yaw = jnp.arctan2(R[1, 0], R[0, 0])
     return jnp.stack([roll, pitch, yaw])
 

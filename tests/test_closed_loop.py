@@ -39,30 +39,14 @@ import numpy as np
 import pytest
 
 from helpers import central_difference, tree_allclose
-from jaxmpc._closed_loop import (
-    LoopConfig,
-    Rollout,
-    closed_loop,
-    make_pushes,
-    ramp_commands,
-    resolve_config,
-    simulate,
-    simulate_batch,
-    stack_scenarios,
-    standing_start,
-    summary,
-    _closed_loop_jit,
-    _initial_guess,
-    _interp,
-    _reference_plan,
-    _shift,
-    _stages_in_first_phase,
-)
+from jaxmpc._experiments import closed_loop_jit, resolve_config, simulate, simulate_batch, summary
+from jaxmpc._loop import closed_loop, initial_guess, interp, reference_plan, shift_plan, stages_in_first_phase
+from jaxmpc._scenario import LoopConfig, Rollout, make_pushes, ramp_commands, stack_scenarios, standing_start
 from jaxmpc._gaits import gait_table, horizon
 from jaxmpc._problem import build_problem
 from jaxmpc._params import Params, Weights
 from jaxmpc._simulator import TruthState
-from jaxmpc._solver import Guess
+from jaxmpc._solver_types import Guess
 
 SPEED_TOL = 0.003
 VELOCITY_TOL = 0.008
@@ -172,9 +156,9 @@ def test_push_recovers(pushed):
 
 
 def test_no_recompile_for_new_data(trot, pushed):
-    size = _closed_loop_jit._cache_size()
+    size = closed_loop_jit._cache_size()
     again = simulate(_scenario(0.7), CONFIG)
-    assert _closed_loop_jit._cache_size() == size
+    assert closed_loop_jit._cache_size() == size
     assert not summary(again)["fallen"]
 
 
@@ -184,11 +168,11 @@ def test_midpoint_arm_levels_the_trot(trot):
     ``arm_lag`` is data, so the same compiled loop runs it.  Measured at 1 m/s
     (3 s, pitch at phase starts after 1 s): paper arm ≈ 0.1 rad, midpoint ≈ 0.01.
     """
-    size = _closed_loop_jit._cache_size()
+    size = closed_loop_jit._cache_size()
     scenario = _scenario(1.0)
     scenario = scenario._replace(model=dataclasses.replace(scenario.model, arm_lag=0.5))
     mid = simulate(scenario, CONFIG)
-    assert _closed_loop_jit._cache_size() == size
+    assert closed_loop_jit._cache_size() == size
     s = summary(mid)
     assert not s["fallen"] and s["mean_speed_error"] <= MIDPOINT_SPEED_TOL
 
@@ -272,14 +256,14 @@ UNREACHABLE = 0.05
 def test_failed_solves_run_the_reference_policy(trot):
     """``on_failure="reference"`` (the default): a solve that fails is counted and the
     phase runs the reference policy (x_d with x̂_0 measured, u_ref), never NaN."""
-    from jaxmpc._solver import Status
+    from jaxmpc._solver_types import Status
 
     assert CONFIG.on_failure == "reference"
-    size = _closed_loop_jit._cache_size()
+    size = closed_loop_jit._cache_size()
     sc = _scenario(1.0)
     sc = sc._replace(model=dataclasses.replace(sc.model, lmax_mpc=UNREACHABLE))
     r = simulate(sc, CONFIG)
-    assert _closed_loop_jit._cache_size() == size
+    assert closed_loop_jit._cache_size() == size
     s = summary(r)
     log = jax.tree_util.tree_map(np.asarray, r.log)
     running = log.running
@@ -353,11 +337,11 @@ def test_seeds_and_warm_start():
     @jax.jit  # one small compile instead of hundreds of eager dispatches
     def seeds(p0, p1, plan):
         hz0, hz1 = (horizon(table, k, n_phases=2, divisions=4) for k in (0, 1))
-        shifted = _shift(plan, _stages_in_first_phase(hz0))
-        warm = _initial_guess(p1, hz1, LoopConfig(seed="warm"), shifted, jnp.asarray(True))
-        first = _initial_guess(p1, hz1, LoopConfig(seed="warm"), shifted, jnp.asarray(False))
-        a, b = (_initial_guess(p0, hz0, LoopConfig(seed=c), shifted, jnp.asarray(True)) for c in ("A", "B"))
-        return warm, first, a, b, _reference_plan(p0)
+        shifted = shift_plan(plan, stages_in_first_phase(hz0))
+        warm = initial_guess(p1, hz1, LoopConfig(seed="warm"), shifted, jnp.asarray(True))
+        first = initial_guess(p1, hz1, LoopConfig(seed="warm"), shifted, jnp.asarray(False))
+        a, b = (initial_guess(p0, hz0, LoopConfig(seed=c), shifted, jnp.asarray(True)) for c in ("A", "B"))
+        return warm, first, a, b, reference_plan(p0)
 
     warm, first, a, b, ref = seeds(p0, p1, plan)
     # The first phase of the new horizon is the second of the old; the new last phase is seeded as case D.
@@ -372,11 +356,11 @@ def test_seeds_and_warm_start():
 def test_command_schedule_interpolation():
     times, values = jnp.array([1.0, 2.0, 2.0, 3.0]), jnp.array([[0.0], [1.0], [5.0], [7.0]])
     t = jnp.array([0.0, 1.0, 1.5, 2.0, 2.5, 3.0, 9.0])
-    interp = jax.jit(_interp)
-    assert np.allclose(interp(t, times, values)[:, 0], [0.0, 0.0, 0.5, 5.0, 6.0, 7.0, 7.0])
-    grad = jax.jit(jax.grad(lambda v: jnp.sum(_interp(t, times, v))))(values)
+    interp_jit = jax.jit(interp)
+    assert np.allclose(interp_jit(t, times, values)[:, 0], [0.0, 0.0, 0.5, 5.0, 6.0, 7.0, 7.0])
+    grad = jax.jit(jax.grad(lambda v: jnp.sum(interp_jit(t, times, v))))(values)
     assert np.all(np.isfinite(grad))
-    assert np.allclose(_interp(t, jnp.array([0.5]), jnp.array([[2.0]]))[:, 0], 2.0)
+    assert np.allclose(interp_jit(t, jnp.array([0.5]), jnp.array([[2.0]]))[:, 0], 2.0)
 
 
 @pytest.mark.parametrize(

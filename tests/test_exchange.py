@@ -74,6 +74,13 @@ def test_load_rejects_bad_files(tmp_path):
     x0[3] = np.nan
     with pytest.raises(ValueError, match="'x0' must be finite"):
         jaxmpc.load_problem(_write(tmp_path / "c.npz", **dict(good, x0=x0)))
+    # NaN marks swing stages in pref; inf never means anything.
+    pref = good["pref"].copy()
+    pref[0, 0, 0] = np.inf
+    with pytest.raises(ValueError, match="'pref' must be finite where not NaN"):
+        jaxmpc.load_problem(_write(tmp_path / "e.npz", **dict(good, pref=pref)))
+    with pytest.raises(ValueError, match="'dt' must be non-negative"):
+        jaxmpc.load_problem(_write(tmp_path / "f.npz", **dict(good, dt=-good["dt"])))
     # Object arrays would need unpickling: refused.
     np.savez(tmp_path / "d.npz", **dict(good, extra=np.array([{"a": 1}], dtype=object)))
     with pytest.raises(ValueError, match="cannot read problem file|pickle"):

@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 
 import jaxmpc
-from jaxmpc import _solver as sv
 
 # The issue's bound at tolerance 1e-9.  Measured: worst relative error 2e-6 over these
 # problems and directions, about the disagreement of central differences at steps
@@ -26,7 +25,7 @@ FD_STEP = 1e-5
 # Active: multiplier above this, per newton of f_s (friction) or per metre (reach).
 ACTIVE = 1e-3
 
-OPTIONS = sv.SolverOptions(max_slots=24, max_footholds=8, tol_violation=TOL, tol_stationarity=TOL,
+OPTIONS = jaxmpc.SolverOptions(max_slots=24, max_footholds=8, tol_violation=TOL, tol_stationarity=TOL,
                            tol_complementarity=TOL, max_iterations=80)
 
 # (gait, speed, yaw rate, seed): each has active friction and active reach rows at its optimum.
@@ -38,7 +37,7 @@ FAST, SHORT_LEG = ("pace", 1.0, 0.0, 9), 0.05
 
 
 def _functional(problem, c_x, c_u, options=OPTIONS):
-    sol = sv.solve(problem, options)
+    sol = jaxmpc.solve(problem, options)
     return jnp.sum(c_x * sol.X) + jnp.sum(c_u * sol.U)
 
 
@@ -46,7 +45,7 @@ def _functional(problem, c_x, c_u, options=OPTIONS):
 def compiled():
     value = jax.jit(_functional)
     grad = jax.jit(jax.grad(_functional, allow_int=True))
-    solve = jax.jit(lambda p: sv.solve(p, OPTIONS))
+    solve = jax.jit(lambda p: jaxmpc.solve(p, OPTIONS))
     return value, grad, solve
 
 
@@ -76,7 +75,7 @@ def test_solution_gradient_with_active_constraints(case, compiled):
     gait, speed, yaw, seed = case
     p = jaxmpc.scenario_problem(gait, speed, yaw, seed=seed)
     sol = compiled[2](p)
-    assert int(sol.status) == sv.Status.SUCCESS
+    assert int(sol.status) == jaxmpc.Status.SUCCESS
     assert int(jnp.sum(sol.friction_multiplier > ACTIVE)) >= 1, "no active friction row"
     assert int(jnp.sum(sol.reach_multiplier > ACTIVE)) >= 1, "no active reach row"
     rng = np.random.default_rng(seed)
@@ -102,7 +101,7 @@ def test_gradient_of_unconverged_solve_is_zero_and_flagged(compiled):
     short = p._replace(lmax=jnp.asarray(SHORT_LEG))
     T = p.dt.shape[0]
     c_x, c_u = jnp.full((T + 1, 12), 0.01), jnp.full((T, 24), 0.01)
-    assert int(solve(short).status) != sv.Status.SUCCESS
+    assert int(solve(short).status) != jaxmpc.Status.SUCCESS
     assert np.isfinite(float(value(short, c_x, c_u)))
     g_short, g_ok = grad(short, c_x, c_u), grad(p, c_x, c_u)
     for name in ("Q", "R", "x0", "dt", "mu", "lmax", "inertia"):
@@ -123,6 +122,6 @@ def test_tight_tolerance_converges_with_active_rows(compiled):
     """At tolerance 1e-9 the Newton directions stay exact on active rows: every stiff bound converges."""
     for speed, yaw, seed in STIFF_BOUNDS:
         sol = compiled[2](jaxmpc.scenario_problem("bound", speed, yaw, seed=seed))
-        assert int(sol.status) == sv.Status.SUCCESS, (speed, yaw, seed, int(sol.iterations))
+        assert int(sol.status) == jaxmpc.Status.SUCCESS, (speed, yaw, seed, int(sol.iterations))
         assert int(sol.iterations) <= STIFF_MAX_ITERATIONS
         assert float(sol.stationarity) <= TOL

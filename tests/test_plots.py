@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from jaxmpc._closed_loop import LoopConfig, make_pushes, ramp_commands, simulate, standing_start
+from jaxmpc._experiments import simulate
+from jaxmpc._scenario import LoopConfig, make_pushes, ramp_commands, standing_start
 from jaxmpc._plots import animate_rollout, plot_footfalls, plot_states
 
 CONFIG = LoopConfig(duration=3.0)

@@ -202,6 +202,32 @@ def test_bad_options_raise(kwargs, match):
         jaxmpc.build_problem(GOOD["x0"], GOOD["footholds"], "trot", 0, (0.5, 0, 0), **kwargs)
 
 
+def test_validate_problem():
+    """A Problem before solving: shapes with batch axes, finite, dt ≥ 0; optional fields unchecked."""
+    from jaxmpc._problem import validate_problem
+
+    p = jaxmpc.build_problem(GOOD["x0"], GOOD["footholds"], "trot", 0, (0.5, 0, 0))
+    batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), p, p)
+    bad = [
+        ((1, 2), "problem must be a jaxmpc.Problem, got tuple"),
+        (p._replace(dt=p.dt[:1]), r"problem.dt must have at least 2 stages, got shape \(1,\)"),
+        (p._replace(x0=p.x0[:11]), r"problem.x0 must have shape \(12,\), got \(11,\)"),
+        (p._replace(xd=p.xd.at[0, 0].set(jnp.nan)), r"problem.xd must be finite \(got NaN or inf\)"),
+        (p._replace(mass=jnp.inf), "problem.mass must be finite"),
+        (p._replace(dt=p.dt.at[0].set(-0.1)), "problem.dt must be non-negative"),
+        (batch._replace(x0=p.x0), r"problem.x0 must have shape \(2, 12\), got \(12,\)"),
+        (p._replace(x0=p.x0 + 0j), "problem.x0 must be real"),
+    ]
+    validate_problem(p)
+    validate_problem(batch)
+    validate_problem(p._replace(pref=jnp.full_like(p.pref, jnp.nan)))
+    for problem, match in bad:
+        with pytest.raises(ValueError, match=match):
+            validate_problem(problem)
+    with pytest.raises(ValueError, match="candidate.x0 must have shape"):
+        validate_problem(p._replace(x0=p.x0[:11]), name="candidate")
+
+
 def test_terminal_weight_follows_q_by_default():
     """SPEC §6: Q_T = Q.  ``Weights.QT = None`` (default) keeps it so when Q changes."""
     x0 = jnp.array([0.0, 0.0, 0.45] + [0.0] * 9)

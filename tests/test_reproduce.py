@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from jaxmpc import _reproduce as rp
-from jaxmpc._closed_loop import LoopConfig, make_pushes, ramp_commands, simulate, standing_start
+from jaxmpc._experiments import simulate
+from jaxmpc._scenario import LoopConfig, make_pushes, ramp_commands, standing_start
 
 CONFIG = LoopConfig(duration=3.0)  # as tests/test_closed_loop.py: one compiled loop for both modules
 

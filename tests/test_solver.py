@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 import jaxmpc
-from jaxmpc import _solver as sv
+from jaxmpc import _condensed, _interior_point, _layout, _rollout
+from jaxmpc._problem import arm_lag_of
 
 # IPOPT solved the references to its tolerance 1e-6; the issue's bounds.
 REF_OBJ_RTOL = 1e-6
@@ -22,17 +23,17 @@ VMAP_TOL = 1e-10
 VMAP_BATCH = 64
 
 REFERENCES = ["trot_v0.5_N2_K4", "bound_v1.0_N2_K4", "rotary_gallop_v1.0_N3_K4"]
-T8 = sv.SolverOptions(max_slots=16, max_footholds=4)  # fits trot, bound, pace, pronk (N=2, K=4)
+T8 = jaxmpc.SolverOptions(max_slots=16, max_footholds=4)  # fits trot, bound, pace, pronk (N=2, K=4)
 
 
 @pytest.fixture(scope="module")
 def solve8():
-    return jax.jit(lambda p: sv.solve(p, T8))
+    return jax.jit(lambda p: jaxmpc.solve(p, T8))
 
 
 @pytest.fixture(scope="module")
 def solve8_batch():
-    return jax.jit(jax.vmap(lambda p: sv.solve(p, T8)))
+    return jax.jit(jax.vmap(lambda p: jaxmpc.solve(p, T8)))
 
 
 def stack(problems):
@@ -50,8 +51,8 @@ def _rebuild(d):
 def test_reference_optimum(ref, reference):
     d = reference(ref)
     p = _rebuild(d)
-    sol = sv.solve_problem(p)
-    assert int(sol.status) == sv.Status.SUCCESS, sv.Status(int(sol.status)).message
+    sol = jaxmpc.solve_problem(p)
+    assert int(sol.status) == jaxmpc.Status.SUCCESS, jaxmpc.Status(int(sol.status)).message
     np.testing.assert_allclose(float(sol.objective), float(d["sol_obj"]), rtol=REF_OBJ_RTOL)
     np.testing.assert_allclose(np.asarray(sol.U), d["sol_U"], atol=REF_U_ATOL)
     np.testing.assert_allclose(np.asarray(sol.X), d["sol_X"], atol=REF_U_ATOL)
@@ -130,7 +131,7 @@ def test_perturbed_problems_agree_with_trust_constr(gait):
     n_ph = int(jaxmpc.gait_table(gait).n_phases)
     problems = [jaxmpc.scenario_problem(gait, rng.uniform(0, 2.5), rng.uniform(-1.5, 1.5),
                                         phase_index=int(rng.integers(n_ph)), seed=200 + k) for k in range(10)]
-    sol = sv.solve_problem(stack(problems))
+    sol = jaxmpc.solve_problem(stack(problems))
     status = np.asarray(sol.status)
     assert np.all(status == 0), status
     assert float(jnp.max(sol.violation)) <= 1e-6 and float(jnp.max(sol.stationarity)) <= 1e-6
@@ -145,7 +146,7 @@ def test_bad_chunk_is_rejected():
     p = jaxmpc.scenario_problem("trot", 1.0, seed=1)
     for chunk in (0, -2, 1.5, "fast"):
         with pytest.raises(ValueError, match="chunk"):
-            sv.solve_problem(stack([p, p]), chunk=chunk)
+            jaxmpc.solve_problem(stack([p, p]), chunk=chunk)
 
 
 def test_failures_report_status_not_nan(solve8_batch):
@@ -153,17 +154,17 @@ def test_failures_report_status_not_nan(solve8_batch):
     bad = good._replace(x0=good.x0.at[3].set(jnp.nan))
     sol = solve8_batch(stack([good, bad] + [good] * (VMAP_BATCH - 2)))  # the size test_vmap_equals_single_solves compiled
     status = np.asarray(sol.status)
-    assert status[0] == 0 and status[2] == 0 and status[1] == sv.Status.NONFINITE
+    assert status[0] == 0 and status[2] == 0 and status[1] == jaxmpc.Status.NONFINITE
     np.testing.assert_array_equal(np.asarray(sol.U[0]), np.asarray(sol.U[2]))
     # MAX_ITERATIONS: see test_statuses_are_per_member (one compiled program for both).
-    assert "maximum number of iterations" in sv.Status.MAX_ITERATIONS.message
+    assert "maximum number of iterations" in jaxmpc.Status.MAX_ITERATIONS.message
 
 
 def test_layout_overflow_is_reported(solve8):
     p = jaxmpc.scenario_problem("stand", 0.0)  # 32 stance slots; T8 has 16
-    assert sv.required_sizes(p)[0] > T8.max_slots
+    assert jaxmpc.required_sizes(p)[0] > T8.max_slots
     sol = solve8(p)
-    assert int(sol.status) == sv.Status.LAYOUT_OVERFLOW
+    assert int(sol.status) == jaxmpc.Status.LAYOUT_OVERFLOW
     assert np.all(np.isfinite(np.asarray(sol.U))) and np.all(np.isfinite(np.asarray(sol.X)))
 
 
@@ -175,15 +176,15 @@ def test_layout_overflow_is_reported(solve8):
 # stops at the cap.  The stand has 32 stance slots, T8 allows 16.
 CAPPED = dataclasses.replace(T8, max_iterations=13)
 CHUNKS = (1, None)
-BATCH_STATUS = [sv.Status.SUCCESS, sv.Status.MAX_ITERATIONS, sv.Status.LAYOUT_OVERFLOW, sv.Status.SUCCESS,
-                sv.Status.SUCCESS, sv.Status.SUCCESS]
+BATCH_STATUS = [jaxmpc.Status.SUCCESS, jaxmpc.Status.MAX_ITERATIONS, jaxmpc.Status.LAYOUT_OVERFLOW, jaxmpc.Status.SUCCESS,
+                jaxmpc.Status.SUCCESS, jaxmpc.Status.SUCCESS]
 # chunk changes only how members are scheduled; vmap reorders reductions (measured:
 # U and X agree to 4e-16 relative / 1e-14 absolute between them).
 CHUNK_TOL = VMAP_TOL
 
 
 def _default_guess(p):
-    return sv.Guess(p.xd.at[0].set(p.x0), p.uref)
+    return jaxmpc.Guess(p.xd.at[0].set(p.x0), p.uref)
 
 
 @pytest.fixture(scope="module")
@@ -197,9 +198,9 @@ def chunked():
         jaxmpc.scenario_problem("pace", 1.0, 0.0, phase_index=0, seed=9),
     ]
     guesses = [_default_guess(p) for p in problems]
-    guesses[3] = sv.Guess(*jaxmpc.seed_guess(problems[3], forces=True, footholds=False))
+    guesses[3] = jaxmpc.Guess(*jaxmpc.seed_guess(problems[3], forces=True, footholds=False))
     batch, init = stack(problems), stack(guesses)
-    return problems, guesses, {c: sv.solve_problem(batch, CAPPED, init, chunk=c) for c in CHUNKS}
+    return problems, guesses, {c: jaxmpc.solve_problem(batch, CAPPED, init, chunk=c) for c in CHUNKS}
 
 
 def test_statuses_are_per_member(chunked, solve8):
@@ -208,7 +209,7 @@ def test_statuses_are_per_member(chunked, solve8):
     their single-solve solutions, and nothing is NaN."""
     problems, _, sols = chunked
     for c, sol in sols.items():
-        status = [sv.Status(int(k)) for k in np.asarray(sol.status)]
+        status = [jaxmpc.Status(int(k)) for k in np.asarray(sol.status)]
         assert status == BATCH_STATUS, (c, status)
         assert int(sol.iterations[1]) == CAPPED.max_iterations
         for leaf in (sol.X, sol.U, sol.objective, sol.violation, sol.stationarity, sol.complementarity):
@@ -247,7 +248,7 @@ def test_initial_guess_is_used(chunked, solve8):
     problems, guesses, sols = chunked
     alone = solve8(problems[3])  # default seed
     for sol in sols.values():
-        assert int(sol.status[3]) == sv.Status.SUCCESS
+        assert int(sol.status[3]) == jaxmpc.Status.SUCCESS
         assert int(sol.iterations[3]) > int(alone.iterations)
         np.testing.assert_allclose(float(sol.objective[3]), float(alone.objective), rtol=1e-8)
         np.testing.assert_allclose(np.asarray(sol.U[3]), np.asarray(alone.U), atol=REF_U_ATOL)
@@ -267,10 +268,10 @@ def test_bad_initial_guess_is_rejected():
     ]
     for match, init in cases:
         with pytest.raises(ValueError, match=match):
-            sv.solve_problem(p, T8, init)
+            jaxmpc.solve_problem(p, T8, init)
     # Batched: the guess must carry the problem's batch axes.
     with pytest.raises(ValueError, match="init.X"):
-        sv.solve_problem(stack([p, p]), T8, sv.Guess(good.X, stack([good.U, good.U])), chunk=1)
+        jaxmpc.solve_problem(stack([p, p]), T8, jaxmpc.Guess(good.X, stack([good.U, good.U])), chunk=1)
 
 
 def test_one_compiled_solver_serves_all_gaits_and_phases(solve8):
@@ -283,11 +284,11 @@ def test_one_compiled_solver_serves_all_gaits_and_phases(solve8):
 
 @jax.jit
 def _lagrangian_gradient(z, p, lay, lam_f, lam_r):
-    return jax.grad(lambda zz: sv._cost(zz, p, lay) + jnp.dot(lam_f, sv._friction(zz, p, lay))
-                    + jnp.dot(lam_r, sv._reach(zz, p, lay)))(z)
+    return jax.grad(lambda zz: _rollout.cost(zz, p, lay) + jnp.dot(lam_f, _rollout.friction(zz, p, lay))
+                    + jnp.dot(lam_r, _rollout.reach(zz, p, lay)))(z)
 
 
-_cost_gradient = jax.jit(jax.grad(sv._cost))
+_cost_gradient = jax.jit(jax.grad(_rollout.cost))
 
 
 def test_stationarity_is_the_scaled_kkt_residual(solve8):
@@ -296,13 +297,13 @@ def test_stationarity_is_the_scaled_kkt_residual(solve8):
     for gait, speed, yaw, seed in [("trot", 0.5, 0.0, 1), ("trot", 1.5, 0.8, 2), ("bound", 1.0, 0.0, 3)]:
         p = jaxmpc.scenario_problem(gait, speed, yaw, seed=seed)
         sol = solve8(p)
-        assert int(sol.status) == sv.Status.SUCCESS
-        lay = sv.layout(p, T8.max_slots, T8.max_footholds)
+        assert int(sol.status) == jaxmpc.Status.SUCCESS
+        lay = _layout.layout(p, T8.max_slots, T8.max_footholds)
         valid = lay.slot_valid
         lam_f = jnp.where(valid[:, None], sol.friction_multiplier[lay.slot_stage, lay.slot_foot], 0.0)
         lam_r = jnp.where(valid, sol.reach_multiplier[lay.slot_stage, lay.slot_foot], 0.0)
 
-        z0 = sv._encode(sv.Guess(p.xd.at[0].set(p.x0), p.uref), p, lay)
+        z0 = _layout.encode(jaxmpc.Guess(p.xd.at[0].set(p.x0), p.uref), p, lay)
         grad_l = _lagrangian_gradient(sol.z, p, lay, lam_f.reshape(-1), lam_r)
         grad_f = _cost_gradient(sol.z, p, lay)
         start = float(jnp.max(jnp.abs(_cost_gradient(z0, p, lay)))) / 100
@@ -316,14 +317,40 @@ def test_stationarity_is_the_scaled_kkt_residual(solve8):
     assert any(in_effect), in_effect
 
 
+def _stage_next(x, v, d, problem):
+    """x_{i+1} of stage i by the model's (9)–(10), from the solver's stage variables (for jacfwd)."""
+    return jaxmpc.discrete_dynamics(x, _rollout.stage_input(x, v, d), d.dt, problem.mass, problem.inertia,
+                                    problem.gravity, arm_lag_of(problem))
+
+
+def _derivatives_autodiff(z, lam, problem, lay) -> _condensed.Derivatives:
+    """Reference for the condensed derivatives: forward-over-reverse autodiff through the rollout."""
+    S = lay.slot_stage.shape[0]
+    jac_fric = jax.jacfwd(_rollout.friction)(jnp.zeros_like(z), problem, lay)
+
+    def lagrangian(zz):
+        return _rollout.cost(zz, problem, lay) + jnp.dot(lam[4 * S:], _rollout.reach(zz, problem, lay))
+
+    def first(zz):
+        grad = jax.grad(lagrangian)(zz)
+        reach = _rollout.reach(zz, problem, lay)
+        return (grad, reach), (grad, reach)
+
+    (hess, jac_reach), (grad, reach) = jax.jacfwd(first, has_aux=True)(z)
+    g = jnp.concatenate([_rollout.friction(z, problem, lay), reach])
+    jac_g = jnp.concatenate([jac_fric, jac_reach], axis=0)
+    return _condensed.Derivatives(f=_rollout.cost(z, problem, lay), g=g, grad_l=grad + jac_fric.T @ lam[: 4 * S],
+                                  hess_l=hess, jac_g=jac_g, hess_gn=hess)
+
+
 def test_structured_derivatives_match_autodiff():
     for gait, phase in [("bound_flight", 1)]:  # flight, padding and feet already down in one horizon
         p = jaxmpc.scenario_problem(gait, 1.2, 0.5, phase_index=phase, seed=2)
-        lay = sv.layout(p, 16, 4)
-        z = sv._encode(sv.Guess(p.xd.at[0].set(p.x0), p.uref), p, lay) + 0.01
+        lay = _layout.layout(p, 16, 4)
+        z = _layout.encode(jaxmpc.Guess(p.xd.at[0].set(p.x0), p.uref), p, lay) + 0.01
         lam = jnp.linspace(0.1, 2.0, 5 * 16)
-        a = jax.jit(sv._derivatives)(z, lam, p, lay)
-        b = jax.jit(sv._derivatives_autodiff)(z, lam, p, lay)
+        a = jax.jit(_condensed.derivatives)(z, lam, p, lay)
+        b = jax.jit(_derivatives_autodiff)(z, lam, p, lay)
         for name in ("f", "g", "grad_l", "hess_l", "jac_g"):
             x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
             np.testing.assert_allclose(x, y, atol=1e-10 * max(1.0, np.abs(y).max()), err_msg=name)
@@ -334,13 +361,13 @@ def test_closed_form_stage_jacobians_match_autodiff():
     p = jaxmpc.scenario_problem("rotary_gallop", 1.5, 0.8, phase_index=2, seed=4)
     for lag in (0.0, 0.5):
         q = p._replace(arm_lag=jnp.asarray(lag))
-        lay = sv.layout(q, 16, 6)
-        data = sv._stage_data(q)
-        z = sv._encode(sv.Guess(q.xd.at[0].set(q.x0), q.uref), q, lay)
-        V = sv._stage_variables(z, q, lay)
+        lay = _layout.layout(q, 16, 6)
+        data = _rollout.stage_data(q)
+        z = _layout.encode(jaxmpc.Guess(q.xd.at[0].set(q.x0), q.uref), q, lay)
+        V = _rollout.stage_variables(z, q, lay)
         Xs = jnp.asarray(np.random.default_rng(0).normal(size=(q.dt.shape[0], 12))) * 0.5
-        A, B = sv._stage_jacobians(Xs, V, data, q)
-        A2, B2 = jax.vmap(jax.jacfwd(sv._stage_next, argnums=(0, 1)), in_axes=(0, 0, 0, None))(Xs, V, data, q)
+        A, B = _condensed.stage_jacobians(Xs, V, data, q)
+        A2, B2 = jax.vmap(jax.jacfwd(_stage_next, argnums=(0, 1)), in_axes=(0, 0, 0, None))(Xs, V, data, q)
         np.testing.assert_allclose(np.asarray(A), np.asarray(A2), atol=1e-12)
         np.testing.assert_allclose(np.asarray(B), np.asarray(B2), atol=1e-12)
 
@@ -359,7 +386,7 @@ def test_closed_form_rollout_equals_stepping_the_model():
 
     @jax.jit  # one compile per horizon shape; the arm convention is data
     def decode_and_step(z, q, lay):
-        X, U = sv._decode(z, q, lay)
+        X, U = _rollout.decode(z, q, lay)
 
         def step(x, inp):  # the model's (9), driven by the decoded inputs
             u, dt = inp
@@ -375,9 +402,9 @@ def test_closed_form_rollout_equals_stepping_the_model():
         base = base._replace(x0=base.x0.at[5].set(1.1).at[3:5].set(jnp.array([0.2, -0.25])))
         for lag in (0.0, 0.5):
             q = base._replace(arm_lag=jnp.asarray(lag))
-            lay = sv.layout(q, 16, 6)
+            lay = _layout.layout(q, 16, 6)
             assert not bool(lay.overflow)
-            z = sv._encode(sv.Guess(q.xd.at[0].set(q.x0), q.uref), q, lay)
+            z = _layout.encode(jaxmpc.Guess(q.xd.at[0].set(q.x0), q.uref), q, lay)
             z = z + 0.05 * jnp.asarray(np.random.default_rng(1).normal(size=z.shape))
             X, U, Xs, res = decode_and_step(z, q, lay)
             X, U, Xs = np.asarray(X), np.asarray(U), np.asarray(Xs)
@@ -400,37 +427,37 @@ def test_closed_form_rollout_equals_stepping_the_model():
 def test_gauss_newton_part_is_jtwj_of_the_rollout():
     """hess_gn = 2 Jᵀ W J of the weighted residuals (X − x_d, U − u_ref) plus the reach curvature Σ μ/l ∂rᵀ∂r."""
     p = jaxmpc.scenario_problem("bound_flight", 1.2, 0.5, phase_index=1, seed=2)
-    lay = sv.layout(p, 16, 4)
-    z = sv._encode(sv.Guess(p.xd.at[0].set(p.x0), p.uref), p, lay) + 0.01
+    lay = _layout.layout(p, 16, 4)
+    z = _layout.encode(jaxmpc.Guess(p.xd.at[0].set(p.x0), p.uref), p, lay) + 0.01
     lam = jnp.linspace(0.1, 2.0, 5 * 16)
     active = (p.dt > 0).astype(z.dtype)
     wx = jnp.concatenate([active.at[0].set(0.0)[:, None] * p.Q[None, :], p.QT[None, :]], axis=0)
 
     def residual(zz):
-        X, U = sv._decode(zz, p, lay)
+        X, U = _rollout.decode(zz, p, lay)
         return jnp.concatenate([(jnp.sqrt(wx) * (X - p.xd)).reshape(-1),
                                 (jnp.sqrt(active[:, None] * p.R[None, :]) * (U - p.uref)).reshape(-1)])
 
     def arms(zz):
-        X, U = sv._decode(zz, p, lay)
+        X, U = _rollout.decode(zz, p, lay)
         return U.reshape(-1, 4, 2, 3)[lay.slot_stage, lay.slot_foot, 0, :]
 
     J = jax.jacfwd(residual)(z)
     G = jax.jacfwd(arms)(z)  # (S, 3, n)
     mu = jnp.where(lay.slot_valid, lam[4 * 16:], 0.0) / p.lmax
     expected = 2 * J.T @ J + jnp.einsum("s,san,sam->nm", mu, G, G)
-    got = sv._derivatives(z, lam, p, lay).hess_gn
+    got = _condensed.derivatives(z, lam, p, lay).hess_gn
     np.testing.assert_allclose(np.asarray(got), np.asarray(expected), atol=1e-10 * float(jnp.abs(expected).max()))
 
 
 def test_structured_barrier_matches_dense():
     p = jaxmpc.scenario_problem("trot", 1.0, seed=5)
-    lay = sv.layout(p, 16, 4)
-    z = sv._encode(sv.Guess(p.xd.at[0].set(p.x0), p.uref), p, lay)
-    der = sv._derivatives(z, jnp.ones(80), p, lay)
+    lay = _layout.layout(p, 16, 4)
+    z = _layout.encode(jaxmpc.Guess(p.xd.at[0].set(p.x0), p.uref), p, lay)
+    der = _condensed.derivatives(z, jnp.ones(80), p, lay)
     D = jnp.linspace(0.5, 3.0, 80)
     dense = (der.jac_g.T * D[None, :]) @ der.jac_g
-    np.testing.assert_allclose(np.asarray(sv._barrier(der.jac_g, D, z.shape[0])), np.asarray(dense), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(_interior_point.barrier(der.jac_g, D, z.shape[0])), np.asarray(dense), atol=1e-12)
 
 
 # Table III cases A–C set R = 0: the problem is then singular along directions the
@@ -444,7 +471,7 @@ CASE_MIN_CONVERGED = {"A": CASE_PROBLEMS, "B": CASE_PROBLEMS, "C": CASE_PROBLEMS
 
 @pytest.fixture(scope="module")
 def solve_seeded():
-    return jax.jit(lambda q, g: sv.solve(q, T8, g))
+    return jax.jit(lambda q, g: jaxmpc.solve(q, T8, g))
 
 
 @pytest.mark.parametrize("case", ["A", "B", "C", "D"])
@@ -457,11 +484,11 @@ def test_table_iii_cases_run(case, solve_seeded):
         if case != "D":
             p = p._replace(R=jnp.zeros_like(p.R))
         X, U = jaxmpc.seed_guess(p, forces=forces, footholds=feet)
-        sol = solve_seeded(p, sv.Guess(X, U))
-        status = sv.Status(int(sol.status))
-        assert status in (sv.Status.SUCCESS, sv.Status.MAX_ITERATIONS), (case, seed, status.message)
+        sol = solve_seeded(p, jaxmpc.Guess(X, U))
+        status = jaxmpc.Status(int(sol.status))
+        assert status in (jaxmpc.Status.SUCCESS, jaxmpc.Status.MAX_ITERATIONS), (case, seed, status.message)
         assert np.all(np.isfinite(np.asarray(sol.U))) and np.isfinite(float(sol.objective))
-        if status == sv.Status.SUCCESS:
+        if status == jaxmpc.Status.SUCCESS:
             converged += 1
             assert float(sol.violation) <= 1e-6
     assert converged >= CASE_MIN_CONVERGED[case], (case, converged)
@@ -476,7 +503,7 @@ def grad_problem():
 
 
 def _loss(p, opts, Q, R, x0):
-    sol = sv.solve(p._replace(Q=Q, R=R, x0=x0), opts)
+    sol = jaxmpc.solve(p._replace(Q=Q, R=R, x0=x0), opts)
     return sol.objective + 0.01 * jnp.sum(sol.U[0, 3:6] ** 2)  # objective and first-stage forces
 
 
@@ -496,13 +523,12 @@ _FLOAT32_SCRIPT = """
 import json, sys
 import numpy as np
 import jaxmpc
-from jaxmpc import _solver as sv
 rng = np.random.default_rng(0)
 out = []
 for k in range(6):
     p = jaxmpc.scenario_problem("trot", rng.uniform(0, 2.0), rng.uniform(-1, 1),
                                 phase_index=int(rng.integers(2)), seed=k)
-    s = sv.solve_problem(p)
+    s = jaxmpc.solve_problem(p)
     out.append([str(p.x0.dtype), int(s.status), float(s.objective), float(s.violation)])
 print(json.dumps(out))
 """
@@ -525,15 +551,15 @@ def test_float32_converges_to_the_float64_optimum():
     rng = np.random.default_rng(0)
     for k, (dtype, status, obj, viol) in enumerate(res):
         assert dtype == "float32"
-        assert status == sv.Status.SUCCESS, (k, status)
+        assert status == jaxmpc.Status.SUCCESS, (k, status)
         p = jaxmpc.scenario_problem("trot", rng.uniform(0, 2.0), rng.uniform(-1, 1),
                                     phase_index=int(rng.integers(2)), seed=k)
-        ref = sv.solve_problem(p)
+        ref = jaxmpc.solve_problem(p)
         assert int(ref.status) == 0
         # float32 resolves ~1e-7; the objective sums terms up to ~1e4 times larger than its
         # changes near the optimum, so 1e-4 relative is the honest bound.
         assert obj == pytest.approx(float(ref.objective), rel=1e-4)
         assert viol <= 1e-3
-    options = sv.SolverOptions()
+    options = jaxmpc.SolverOptions()
     assert options.tolerances(np.float64) == (1e-6, 1e-6, 1e-6)
     assert options.tolerances(np.float32) == (1e-3, 1e-3, 1e-3)

@@ -105,6 +105,7 @@ def main(argv=None) -> int:
     mode.add_argument("--write", action="store_true", help=f"record the outputs in {PATH.name}")
     mode.add_argument("--compare", action="store_true", help=f"compare this code's outputs with {PATH.name}")
     args = parser.parse_args(argv)
+    print(f"jaxmpc from {pathlib.Path(jaxmpc.__file__).parent}")
     values = outputs()
     if args.write:
         _write(values)

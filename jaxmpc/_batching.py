@@ -1,0 +1,43 @@
+"""Running a solver over a batch: members in lock step (vmapped) or one after another.
+
+On the CPU XLA runs batched small operations at a low fraction of peak and a
+vmapped ``while_loop`` runs every member for as many iterations as its
+slowest one; on an accelerator the batch is the parallelism.  Shared by the
+solver's and the closed loop's batched entry points.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+from jax import lax
+
+__all__ = ["batch_chunk", "map_batch"]
+
+
+def batch_chunk(chunk, batch_size: int) -> int:
+    """Resolve a ``chunk`` argument: how many batch members run in lock step (vmapped).
+
+    ``"auto"`` is 1 on the CPU and the whole batch on an accelerator.  On the
+    CPU the problems are small, XLA runs batched small operations at a low
+    fraction of peak, and a vmapped ``while_loop`` runs every member for as
+    many iterations as its slowest one; one member at a time (``lax.map``)
+    lets each stop at its own iteration count, which is the faster of the two
+    on the CPU today (``benchmarks/RESULTS.md``, solver benchmark §(b)).  On a
+    GPU the batch is the parallelism, so it is vmapped whole.
+    """
+    if chunk == "auto":
+        return 1 if jax.default_backend() == "cpu" else max(int(batch_size), 1)
+    if chunk is None:
+        return max(int(batch_size), 1)
+    if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
+        raise ValueError(f"chunk must be a positive integer, None (vmap the whole batch) or 'auto', got {chunk!r}")
+    return int(chunk)
+
+
+def map_batch(fn, xs, chunk: int):
+    """``fn`` over the leading axis of the pytree ``xs``: ``chunk`` members at a time vmapped, chunks in sequence."""
+    size = jax.tree_util.tree_leaves(xs)[0].shape[0]
+    if chunk >= size and chunk > 1:
+        return jax.vmap(fn)(xs)
+    return lax.map(fn, xs, batch_size=None if chunk == 1 else chunk)

@@ -1,0 +1,396 @@
+"""Primal-dual interior point on the reformulated problem ``min f(z) s.t. g(z) + s = 0, s ≥ 0``.
+
+Mehrotra predictor–corrector.  Newton matrix
+``M = ∇²L + J_gᵀ diag(λ/s) J_g`` with the exact Lagrangian Hessian (condensed
+from per-stage derivatives, :mod:`jaxmpc._condensed`), factorised by one dense
+Cholesky per iteration and reused for predictor and corrector.  Where ``∇²L``
+is not positive definite (far from a solution the bilinear ``r × f`` terms can
+make it indefinite), or where its direction runs straight into the bounds,
+the Gauss–Newton matrix (``∇²L`` less the costate-weighted dynamics
+curvature, positive semi-definite and scaled like the problem) gives the
+direction.  Steps are accepted by a one-point filter (reduce the
+infeasibility or pass an Armijo test on the barrier objective).  Interior
+point rather than augmented Lagrangian: the iteration count barely depends on
+how many friction/reach constraints are active, which keeps a batch in step
+(a vmapped loop runs as long as its slowest member); exact Hessian rather
+than Gauss–Newton: quadratic rather than linear convergence near the
+solution, where the costate-weighted dynamics curvature is not small
+(iteration counts per gait: ``benchmarks/RESULTS.md``).
+
+**Batching.**  The loop is a ``lax.while_loop`` bounded by ``max_iterations``
+whose updates are masked by a per-problem ``done`` flag: under ``vmap`` every
+member stops changing once converged.  ``unrolled=True`` uses a fixed-length
+``lax.scan`` instead, which reverse-mode differentiates through the
+iterations (for checking the implicit gradients).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from jaxmpc import _linalg
+from jaxmpc._condensed import Derivatives, derivatives
+from jaxmpc._layout import Layout, force_scale, masks, slot_maps
+from jaxmpc._problem import Problem
+from jaxmpc._rollout import constraints, cost_and_constraints
+from jaxmpc._solver_types import SolverOptions, Status
+
+__all__ = ["Direction", "NewtonMatrices", "State", "barrier", "initial_state", "newton_matrices", "padding_diagonal",
+           "proximal_weights",
+           "run", "step"]
+
+
+class Direction(NamedTuple):
+    """A primal-dual search direction with its fraction-to-boundary step lengths."""
+
+    dz: jnp.ndarray  # (n,) free variables
+    ds: jnp.ndarray  # (m,) slacks
+    dl: jnp.ndarray  # (m,) multipliers
+    primal_step: jnp.ndarray  # () longest step in (z, s) that keeps s > 0 (times τ)
+    dual_step: jnp.ndarray  # () the same for λ
+    mu_target: jnp.ndarray  # () barrier parameter the corrector aims at
+
+
+def barrier(jac_g, D, n):
+    """``J_gᵀ diag(D) J_g`` using the structure of the rows.
+
+    The friction rows (24) of slot s touch only that slot's three force
+    variables, so their part is block diagonal (S blocks of 3 × 3); only the
+    S reach rows are dense.
+    """
+    m = jac_g.shape[0]
+    S = m // 5
+    jf = jnp.einsum("sasb->sab", jac_g[: 4 * S, : 3 * S].reshape(S, 4, S, 3))  # (S, 4, 3) diagonal blocks
+    blocks = jnp.einsum("sa,sab,sac->sbc", D[: 4 * S].reshape(S, 4), jf, jf)
+    fric = jnp.einsum("sbc,st->sbtc", blocks, jnp.eye(S, dtype=D.dtype)).reshape(3 * S, 3 * S)
+    fric = jnp.pad(fric, ((0, n - 3 * S), (0, n - 3 * S)))
+    jr = jac_g[4 * S:]
+    return fric + (jr.T * D[4 * S:][None, :]) @ jr
+
+
+# Levenberg–Marquardt damping of the Gauss–Newton matrix, δ = 1 in the scaled variables
+# (forces / f_s, footholds in m): negligible against the cost curvature except along
+# directions the cost barely sees.  With R = 0 (Table III cases A–C) those made the
+# Gauss–Newton step huge and every accepted step ≈ 0.
+_GN_DAMPING = 1.0
+# Proximal weight of the exact-Hessian matrix where the input regularisation R of (11)
+# is zero (Table III cases A–C): there the cost is flat along internal forces (a
+# stance pair's push along the line between its feet moves no state) and the
+# optimum is a manifold, not a point.  ``δ (δ / (δ + c_R))²`` per variable, with c_R
+# R's own curvature (scaled variables): δ where R = 0; with Table I's R (case D)
+# c_R ≥ 13 (vertical forces), so at most 5e-4 δ, far below the cost curvature.
+_PROX = 0.3
+# Relative diagonal regularisation of the Newton matrix (see newton_matrices).
+_REGULARISATION = 1e-10
+
+
+def proximal_weights(problem: Problem, lay: Layout):
+    """Diagonal proximal weights (n,) of the exact-Hessian matrix, in the scaled variables.
+
+    A variable whose R weight gives it curvature c_R ≫ δ gets ≈ 0; one with R = 0
+    gets δ = ``_PROX``: a proximal-point (Levenberg–Marquardt) term that picks a
+    point of a flat optimal set without moving the optimum.
+    """
+    T = problem.dt.shape[0]
+    dtype = problem.x0.dtype
+    to_stage, to_foot, to_hold = slot_maps(lay, T, dtype)
+    act = to_stage @ (problem.dt > 0).astype(dtype)
+    Rm = to_foot @ problem.R.reshape(4, 6)  # (S, 6): weights of r_j, f_j
+    fs = force_scale(problem)
+    c_r = jnp.concatenate([(2 * fs**2 * act[:, None] * Rm[:, 3:]).reshape(-1),
+                           (to_hold.T @ (2 * act[:, None] * Rm[:, :2])).reshape(-1)])
+    var_mask, _ = masks(lay)
+    return jnp.where(var_mask, _PROX * (_PROX / (_PROX + c_r)) ** 2, 0.0)
+
+
+def padding_diagonal(var_mask):
+    """``diag(1 − mask)`` (n, n): a unit diagonal on the padding variables, so that every Newton matrix is regular."""
+    return jnp.diag(jnp.where(var_mask, 0.0, 1.0))
+
+
+class NewtonMatrices(NamedTuple):
+    """The parts of the Newton matrix ``M = ∇²L + J_gᵀ diag(λ/s) J_g`` at an iterate.
+
+    ``∇²L = H_gn + H_dyn``: ``H_gn`` (cost and reach curvature) is positive
+    semi-definite and scaled like the problem; ``H_dyn`` (costate-weighted
+    curvature of the bilinear ``r × f`` dynamics) makes ∇²L indefinite far from
+    a solution.  The matrix used is ``H_gn + H_dyn + P`` (:meth:`exact`: Newton,
+    with the proximal weights ``P`` of :func:`proximal_weights`, zero unless R
+    is) where it factorises, else ``H_gn + δI`` (:meth:`gauss_newton`: damped
+    Gauss–Newton, ``_GN_DAMPING``): a descent direction without a guessed shift.
+    """
+
+    base: jnp.ndarray  # (n, n) H_gn + barrier block, padding and regularisation
+    h_dyn: jnp.ndarray  # (n, n) H_dyn
+    prox: jnp.ndarray  # (n, n) diag(P)
+    damping: jnp.ndarray  # (n, n) δ I on the real variables
+
+    def exact(self):
+        return self.base + self.h_dyn + self.prox
+
+    def gauss_newton(self):
+        return self.base + self.damping
+
+    def blend(self, theta):
+        """θ = 1: :meth:`exact`; θ = 0: :meth:`gauss_newton` (a differentiable selection)."""
+        return self.base + theta * (self.h_dyn + self.prox) + (1 - theta) * self.damping
+
+
+def newton_matrices(der: Derivatives, s, lam, var_mask, prox) -> NewtonMatrices:
+    """The :class:`NewtonMatrices` at ``(z, s, λ)`` (``der`` evaluated at z, λ)."""
+    base = der.hess_gn + padding_diagonal(var_mask)
+    # A relative 1e-10 on the diagonal keeps the θ = 0 matrix regular in directions
+    # the cost ignores (the R = 0 cases of Table III).  Relative to the cost curvature,
+    # before the barrier: on an active row λ/s grows as 1/μ, and 1e-10 of the barrier
+    # block's diagonal would be a shift of order one in the directions tangent to the
+    # active set, which bends every Newton direction there and every gradient.
+    base = base + _REGULARISATION * jnp.diag(jnp.abs(jnp.diag(base)) + 1.0)
+    base = base + barrier(der.jac_g, lam / s, var_mask.shape[0])
+    return NewtonMatrices(base=base, h_dyn=der.hess_l - der.hess_gn, prox=jnp.diag(prox),
+                          damping=_GN_DAMPING * jnp.diag(var_mask.astype(base.dtype)))
+
+
+def _factor_differentiable(mats: NewtonMatrices, dtype):
+    """``(Cholesky, θ)`` in plain JAX (reverse-mode differentiable, for the unrolled mode).
+
+    θ is picked without differentiating the trial factorisation (a failed one
+    is NaN, which would leak into the gradient through the selection); then the
+    chosen matrix is factorised once.
+    """
+    ok = jnp.all(jnp.isfinite(_linalg.cholesky(lax.stop_gradient(mats.exact())).L))
+    theta = jnp.where(ok, 1.0, 0.0).astype(dtype)
+    return _linalg.cholesky(mats.blend(theta)), theta
+
+
+class State(NamedTuple):
+    """The interior-point iterate and its termination record (masked updates under vmap)."""
+
+    # primal-dual iterate
+    z: jnp.ndarray  # (n,) free variables
+    s: jnp.ndarray  # (m,) slacks, g + s = 0
+    lam: jnp.ndarray  # (m,) inequality multipliers
+    # termination, frozen once done (masked updates under vmap)
+    k: jnp.ndarray  # () int32 iterations taken
+    done: jnp.ndarray  # () bool
+    status: jnp.ndarray  # () int32 Status
+    # measures at z
+    stationarity: jnp.ndarray
+    complementarity: jnp.ndarray
+    # ‖∇f‖∞ at the starting point / _GRADIENT_SCALE (set by the first iteration)
+    start_gradient: jnp.ndarray
+
+
+# Candidate steps of the line search: the fraction-to-boundary step times _BACKTRACK**k.
+_LINE_SEARCH_STEPS = 6
+_BACKTRACK = 0.5
+# Armijo constant of the barrier-objective test, and the relative decrease of θ or ψ
+# (in units of θ) that the filter's lenient test asks for (IPOPT's η_φ and γ_θ, γ_φ).
+_ARMIJO = 1e-4
+_FILTER_MARGIN = 1e-5
+# Round-off allowance of the Armijo test, in units of eps·|ψ|.
+_ROUND_OFF = 10.0
+# The barrier target μ never goes below this fraction of the complementarity tolerance.
+_MU_FLOOR = 0.1
+# An exact-Hessian direction whose fraction-to-boundary step is shorter than this is
+# compared with the Gauss–Newton one.
+_EXACT_MIN_STEP = 0.5
+# Initial slacks are at least this (units f_s for friction, ~m for reach).
+_SLACK_FLOOR = 1e-2
+# An exact-Hessian step cut this many times by the line search is replaced by the
+# Gauss–Newton one (when that one's accepted step is longer).
+_EXACT_MAX_BACKTRACK = 3
+# Below this primal infeasibility (scaled units) steps must decrease the barrier objective.
+_THETA_MIN = 1e-4
+# Stationarity is relative to the larger of ‖∇f‖∞ at the iterate and ‖∇f‖∞ at the start
+# over this: IPOPT's gradient-based objective scaling (nlp_scaling_max_gradient = 100)
+# applies the latter.  With no active constraint ∇f → 0, and the first alone would make
+# the test absolute (‖∇L‖∞ ≤ 1e-6 on costs of ~1e3 with start gradients ~1e5).
+_GRADIENT_SCALE = 100.0
+
+
+def _max_step(v, dv):
+    ratio = jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
+    return jnp.minimum(1.0, jnp.min(ratio))
+
+
+def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, max_iter: int, prox) -> State:
+    """One interior-point iteration; ``prox`` is :func:`proximal_weights` (constant, computed once by ``run``)."""
+    z, s, lam = state.z, state.s, state.lam
+    var_mask, con_mask = masks(lay)
+    der = derivatives(z, lam, problem, lay)
+    m = jnp.maximum(jnp.sum(con_mask), 1)
+    grad_f = der.grad_l - der.jac_g.T @ lam
+    start_gradient = jnp.where(state.k == 0, jnp.max(jnp.abs(grad_f)) / _GRADIENT_SCALE, state.start_gradient)
+    scale = jnp.maximum(jnp.maximum(1.0, jnp.max(jnp.abs(grad_f))), start_gradient)
+    if jnp.finfo(z.dtype).nmant < 52:
+        # In low precision ∇L carries the round-off of the terms it sums: the
+        # condensed cost gradient (of the size of the cost per unit of z) and
+        # J_gᵀλ, which cancel at a solution.  Scale by them, not by their sum.
+        scale = jnp.maximum(scale, jnp.maximum(jnp.abs(der.f), jnp.max(jnp.abs(der.jac_g.T @ lam))))
+    stat = jnp.max(jnp.abs(der.grad_l)) / scale
+    # Violation in SI units: friction rows are in units of f_s.
+    fs = force_scale(problem)
+    S = lay.slot_stage.shape[0]
+    viol_rows = jnp.maximum(der.g, 0.0) * jnp.concatenate([jnp.full(4 * S, fs), jnp.ones(S, fs.dtype)])
+    viol = jnp.max(jnp.where(con_mask, viol_rows, 0.0))
+    mu = jnp.sum(jnp.where(con_mask, s * lam, 0.0)) / m
+    tol_v, tol_s, tol_c = options.tolerances(z.dtype)
+    converged = (viol <= tol_v) & (stat <= tol_s) & (mu <= tol_c)
+
+    r_p = der.g + s
+
+    def direction(L, solve_linear) -> Direction:
+        def newton(r_c):
+            rhs = -der.grad_l - der.jac_g.T @ ((lam * r_p - r_c) / s)
+            dz = solve_linear(L, rhs)
+            ds = -r_p - der.jac_g @ dz
+            return dz, ds, (-r_c - lam * ds) / s
+
+        # Mehrotra predictor-corrector.
+        dz_a, ds_a, dl_a = newton(s * lam)
+        ap, ad = _max_step(s, ds_a), _max_step(lam, dl_a)
+        mu_aff = jnp.sum(jnp.where(con_mask, (s + ap * ds_a) * (lam + ad * dl_a), 0.0)) / m
+        sigma = jnp.clip((mu_aff / mu) ** 3, 0.0, 1.0)
+        # Never aim below a tenth of the tolerance: slacks collapsing to 1e-20 would
+        # make λ/s overflow the Newton matrix (as IPOPT's μ_min).
+        mu_t = jnp.maximum(sigma * mu, _MU_FLOOR * tol_c)
+        dz, ds, dl = newton(s * lam + ds_a * dl_a - mu_t)
+        # Fraction to the boundary τ = max(τ_min, 1 − μ): near the solution steps approach 1.
+        tau = jnp.maximum(options.step_fraction, 1.0 - mu)
+        ap, ad = jnp.minimum(tau * _max_step(s, ds), 1.0), jnp.minimum(tau * _max_step(lam, dl), 1.0)
+        return Direction(dz=dz, ds=ds, dl=dl, primal_step=ap, dual_step=ad, mu_target=mu_t)
+
+    # Step acceptance (a one-point filter, after IPOPT's): with θ = ‖g + s‖₁ the primal
+    # infeasibility and ψ = f − μ Σ log s the barrier objective, accept the longest of
+    # the candidate steps that reduces θ, or — once nearly feasible — passes an Armijo
+    # test on ψ.  An ℓ1 merit with its penalty above the (large) reach multipliers
+    # rejected good Newton steps near active reach constraints (Maratos effect).
+    theta0 = jnp.sum(jnp.where(con_mask, jnp.abs(r_p), 0.0))
+    feasible = theta0 <= _THETA_MIN
+
+    def log_slacks(ss):
+        return jnp.sum(jnp.where(con_mask, jnp.log(jnp.where(con_mask, ss, 1.0)), 0.0))
+
+    def acceptance(d: Direction):
+        dz, ds, ap, mu_t = d.dz, d.ds, d.primal_step, d.mu_target
+        psi0 = der.f - mu_t * log_slacks(s)
+        slope = (der.grad_l - der.jac_g.T @ lam) @ dz - mu_t * jnp.sum(jnp.where(con_mask, ds / s, 0.0))
+
+        def acceptable(a):
+            cost, gg = cost_and_constraints(z + a * dz, problem, lay)
+            ss = jnp.where(con_mask, s + a * ds, 1.0)
+            theta_a = jnp.sum(jnp.where(con_mask, jnp.abs(gg + ss), 0.0))
+            psi_a = cost - mu_t * log_slacks(ss)
+            # Round-off slack (IPOPT does the same): at a solution the predicted decrease is below
+            # the round-off of ψ, and an exact test would cut good Newton steps there.
+            armijo = (psi_a <= psi0 + _ARMIJO * a * jnp.minimum(slope, 0.0)
+                      + _ROUND_OFF * jnp.finfo(psi0.dtype).eps * jnp.abs(psi0))
+            lenient = (theta_a <= (1 - _FILTER_MARGIN) * theta0) | (psi_a <= psi0 - _FILTER_MARGIN * theta0)
+            return jnp.where(feasible & (slope < 0), armijo, lenient | armijo) & jnp.isfinite(psi_a)
+
+        return acceptable, ap * _BACKTRACK ** jnp.arange(_LINE_SEARCH_STEPS, dtype=z.dtype)
+
+    def line_search(d, usable=True):
+        """Index of the first acceptable candidate step (the last one if none is)."""
+        acceptable, alphas = acceptance(d)
+
+        def untried(c):
+            return usable & ~c[1] & (c[0] < _LINE_SEARCH_STEPS - 1)
+
+        def next_candidate(c):
+            return c[0] + 1, acceptable(alphas[c[0] + 1])
+
+        k_ls, _ = lax.while_loop(untried, next_candidate, (jnp.zeros((), jnp.int32), acceptable(alphas[0])))
+        return k_ls
+
+    if options.unrolled:  # reverse-differentiated: all candidates at once
+        L, exact = _factor_differentiable(newton_matrices(der, s, lam, var_mask, prox), s.dtype)
+        d = direction(L, _linalg.cho_solve)
+        acceptable, alphas = acceptance(d)
+        ok = jax.vmap(acceptable)(alphas)
+        k_ls = jnp.where(jnp.any(ok), jnp.argmax(ok), _LINE_SEARCH_STEPS - 1)
+    else:
+        mats = newton_matrices(der, s, lam, var_mask, prox)
+        f_exact = _linalg.factor(mats.exact())
+        exact_ok = jnp.all(jnp.isfinite(f_exact.L))
+
+        def along(factor):
+            def search(_):
+                d_f = direction(factor(), _linalg.solve)
+                return d_f, line_search(d_f)
+            return search
+
+        def skipped(_):
+            zero = jnp.zeros((), z.dtype)
+            return (Direction(dz=jnp.zeros_like(z), ds=jnp.zeros_like(s), dl=jnp.zeros_like(lam), primal_step=zero,
+                              dual_step=zero, mu_target=zero), jnp.zeros((), jnp.int32))
+
+        # Where ∇²L is not positive definite (typically the first iterations of a
+        # perturbed problem), no exact direction.  The exact-Hessian matrix can also be
+        # positive definite only thanks to the barrier term; its direction then runs into
+        # the bounds (fraction-to-boundary step ≈ 0) or is cut by the line search.  Then
+        # the damped Gauss–Newton direction is taken where its accepted step is longer.
+        # Real branches when solved one at a time; under vmap both sides of each run, so
+        # each direction is computed once.
+        d_exact, k_exact = lax.cond(exact_ok, along(lambda: f_exact), skipped, None)
+        good = exact_ok & (d_exact.primal_step >= _EXACT_MIN_STEP) & (k_exact < _EXACT_MAX_BACKTRACK)
+        d_gn, k_gn = lax.cond(good, skipped, along(lambda: _linalg.factor(mats.gauss_newton())), None)
+        exact = good | (exact_ok & (d_exact.primal_step * _BACKTRACK ** k_exact
+                                    >= d_gn.primal_step * _BACKTRACK ** k_gn))
+        pick = lambda a, b: jnp.where(exact, a, b)  # noqa: E731
+        d, k_ls = jax.tree_util.tree_map(pick, d_exact, d_gn), pick(k_exact, k_gn)
+    dz, ds, dl, ap, ad = d.dz, d.ds, d.dl, d.primal_step, d.dual_step
+    ap = ap * _BACKTRACK ** k_ls.astype(z.dtype)
+    lam_new = jnp.where(con_mask, lam + ad * dl, 0.0)
+    z_new = z + ap * dz
+    s_new = jnp.where(con_mask, s + ap * ds, 1.0)
+    finite = jnp.all(jnp.isfinite(z_new)) & jnp.all(jnp.isfinite(s_new)) & jnp.all(jnp.isfinite(lam_new))
+    last = state.k >= max_iter
+    stop = converged | last | ~finite
+    move = ~state.done & ~stop
+    if options.verbose:
+        jax.debug.print("iter {k:2d}  f {f:.9e}  viol {v:.2e}  stat {st:.2e}  comp {c:.2e}  step {ap:.3f}/{ad:.3f}"
+                        "  {h}", k=state.k, f=der.f, v=viol, st=stat, c=mu, ap=ap, ad=ad, h=exact)
+    status = jnp.where(converged, Status.SUCCESS, jnp.where(~finite, Status.NONFINITE, Status.MAX_ITERATIONS))
+    return State(
+        z=jnp.where(move, z_new, z), s=jnp.where(move, s_new, s), lam=jnp.where(move, lam_new, lam),
+        k=state.k + move.astype(jnp.int32), done=state.done | stop,
+        status=jnp.where(state.done, state.status, status).astype(jnp.int32),
+        stationarity=jnp.where(state.done, state.stationarity, stat),
+        complementarity=jnp.where(state.done, state.complementarity, mu),
+        start_gradient=start_gradient,
+    )
+
+
+def initial_state(z0, problem, lay) -> State:
+    """The starting iterate at ``z0``: central slacks and unit multipliers."""
+    _, con_mask = masks(lay)
+    g = constraints(z0, problem, lay)
+    # Slacks at least _SLACK_FLOOR with unit multipliers: a central start that the
+    # Mehrotra corrector leaves quickly.
+    s0 = jnp.where(con_mask, jnp.maximum(-g, _SLACK_FLOOR), 1.0)
+    lam0 = jnp.where(con_mask, 1.0, 0.0)
+    zero = jnp.zeros((), z0.dtype)
+    return State(z=z0, s=s0, lam=lam0, k=jnp.zeros((), jnp.int32), done=jnp.asarray(False),
+                  status=jnp.asarray(Status.MAX_ITERATIONS, jnp.int32), stationarity=zero, complementarity=zero,
+                  start_gradient=zero)
+
+
+def run(z0, problem, lay, options: SolverOptions) -> State:
+    """Iterate from ``z0`` until every stopping test holds or ``max_iterations`` (bounded, masked loop)."""
+    state = initial_state(z0, problem, lay)
+    max_iter = options.max_iterations
+    prox = proximal_weights(problem, lay)
+    if options.unrolled:
+        # lax.cond, not a masked update, skips finished iterations: their
+        # (unused) derivatives may be non-finite and would poison the gradient.
+        def body(st, _):
+            return lax.cond(st.done, lambda x: x, lambda x: step(x, problem, lay, options, max_iter, prox), st), None
+
+        state, _ = lax.scan(body, state, None, length=max_iter + 1)
+        return state
+    return lax.while_loop(lambda st: ~st.done, lambda st: step(st, problem, lay, options, max_iter, prox), state)

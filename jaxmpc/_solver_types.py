@@ -1,0 +1,122 @@
+"""The solver's vocabulary: options, statuses, the initial guess and the solution.
+
+Below every piece of the solver (layout, condensed derivatives, interior
+point, public API), so that they share these types without importing each
+other.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+__all__ = ["Guess", "Solution", "SolverOptions", "Status"]
+
+
+class Status(enum.IntEnum):
+    """Outcome of a solve; ``Status(k).message`` reads as a sentence."""
+
+    SUCCESS = 0
+    MAX_ITERATIONS = 1
+    NONFINITE = 2
+    LAYOUT_OVERFLOW = 3
+
+    @property
+    def message(self) -> str:
+        return _MESSAGES[self]
+
+
+_MESSAGES = {
+    Status.SUCCESS: "Converged: violation, stationarity and complementarity are within tolerance.",
+    Status.MAX_ITERATIONS: "The maximum number of iterations was reached before convergence.",
+    Status.NONFINITE: "A non-finite value appeared; the last finite iterate is returned.",
+    Status.LAYOUT_OVERFLOW: "The problem has more stance slots than SolverOptions.max_slots/max_footholds allow.",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class SolverOptions:
+    """Solver configuration (frozen and hashable: a static argument of ``jit``).
+
+    Attributes:
+        max_iterations: iteration cap of the bounded loop.
+        tol_violation: max constraint violation at exit, SI units (m, N).
+        tol_stationarity: scaled stationarity ``‖∇_z L‖∞ / max(1, ‖∇_z f‖∞, ‖∇_z f(z_0)‖∞ / 100)``
+            (the last: IPOPT's gradient-based objective scaling at the start).
+        tol_complementarity: average complementarity ``sᵀλ / m``.
+        max_slots: force slots (stance foot-stages) S; ``None``: 4·T, which always fits.
+        max_footholds: foothold slots (stances begun in the horizon) P; ``None``: 4·T.
+        step_fraction: smallest fraction-to-boundary τ (τ = max(τ_min, 1 − μ)).
+        unrolled: fixed-length loop differentiated through its iterations
+            (for checks) instead of implicit differentiation at the solution.
+        verbose: print per-iteration progress with ``jax.debug.print``.
+        low_precision_tolerance: dtype behaviour.  In a dtype with fewer than
+            53 mantissa bits (float32, bfloat16) each tolerance above is
+            raised to at least this value: float32 resolves ~1e-7 relative,
+            forces are ~80 N and the cost ~1e3, so 1e-6 in SI units is out of
+            reach, and driving slacks to 1e-7 makes λ/s swamp the Newton
+            matrix (its Cholesky then fails).  float64 is unaffected.
+    """
+
+    max_iterations: int = 50
+    tol_violation: float = 1e-6
+    tol_stationarity: float = 1e-6
+    tol_complementarity: float = 1e-6
+    max_slots: int | None = None
+    max_footholds: int | None = None
+    step_fraction: float = 0.995
+    unrolled: bool = False
+    verbose: bool = False
+    low_precision_tolerance: float = 1e-3
+
+    def tolerances(self, dtype) -> tuple[float, float, float]:
+        """``(violation, stationarity, complementarity)`` tolerances in use for ``dtype``."""
+        tols = (self.tol_violation, self.tol_stationarity, self.tol_complementarity)
+        if jnp.finfo(dtype).nmant >= 52:
+            return tols
+        return tuple(max(t, self.low_precision_tolerance) for t in tols)
+
+
+class Guess(NamedTuple):
+    """An initial guess in the paper's variables (e.g. a shifted previous solution).
+
+    Attributes:
+        X: (T+1, 12) states (only used through the footholds ``p̂_i + r_ij``).
+        U: (T, 24) inputs.
+    """
+
+    X: jnp.ndarray
+    U: jnp.ndarray
+
+
+class Solution(NamedTuple):
+    """Result of :func:`solve` (with leading batch axes under ``vmap``).
+
+    Attributes:
+        X: (T+1, 12) optimal states.
+        U: (T, 24) optimal inputs.
+        objective: () cost (11).
+        iterations: () int32 Newton iterations.
+        violation: () max constraint violation, SI units (paper variables).
+        stationarity: () scaled KKT stationarity at exit.
+        complementarity: () average complementarity ``sᵀλ/m`` at exit.
+        status: () int32 :class:`Status` (``Status(int(s)).message``).
+        friction_multiplier: (T, 4, 4) multipliers of (24), per newton of f_s.
+        reach_multiplier: (T, 4) multipliers of (23) (squared form / 2 l_max).
+        z: (n,) free variables at exit (for warm starts and inspection).
+    """
+
+    X: jnp.ndarray
+    U: jnp.ndarray
+    objective: jnp.ndarray
+    iterations: jnp.ndarray
+    violation: jnp.ndarray
+    stationarity: jnp.ndarray
+    complementarity: jnp.ndarray
+    status: jnp.ndarray
+    friction_multiplier: jnp.ndarray
+    reach_multiplier: jnp.ndarray
+    z: jnp.ndarray
