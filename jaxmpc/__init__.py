@@ -63,6 +63,17 @@ from jaxmpc._experiments import resolve_config as resolve_config
 from jaxmpc._experiments import time_solves as time_solves
 from jaxmpc._experiments import summary as summary
 
+# Sweeps: Monte-Carlo disturbance studies (docs/sweeps.md)
+from jaxmpc._sweep_config import SweepConfig as SweepConfig
+from jaxmpc._sweep_config import Dist as Dist
+from jaxmpc._sweep_config import PushSpec as PushSpec
+from jaxmpc._sweep_config import Mismatch as Mismatch
+from jaxmpc._sweep_config import Noise as Noise
+from jaxmpc._sweep_config import load_sweep_config as load_sweep_config
+from jaxmpc._sweep import run_sweep as run_sweep
+from jaxmpc._sweep import load_sweep as load_sweep
+from jaxmpc._sweep_report import write_report as write_sweep_report
+
 # Truth simulator (eqs. 1–3) and control model (eqs. 4–10)
 from jaxmpc._simulator import TruthState as TruthState
 from jaxmpc._simulator import truth_state as truth_state
@@ -144,6 +155,15 @@ __all__ = [
     "resolve_config",
     "time_solves",
     "summary",
+    "SweepConfig",
+    "Dist",
+    "PushSpec",
+    "Mismatch",
+    "Noise",
+    "load_sweep_config",
+    "run_sweep",
+    "load_sweep",
+    "write_sweep_report",
     "TruthState",
     "truth_state",
     "measure",

@@ -1,12 +1,15 @@
-"""Command-line interface: ``jaxmpc problem | solve | run | reproduce``.
+"""Command-line interface: ``jaxmpc problem | solve | run | reproduce | sweep``.
 
 The entry point (not the library) switches JAX to float64 unless
-``--float32`` is given.
+``--float32`` is given, and keeps compiled programs in JAX's persistent
+compilation cache (``$JAXMPC_CACHE_DIR``, default ``~/.cache/jaxmpc/jax``;
+``JAXMPC_CACHE_DIR=off`` turns it off), so a second run skips most compiling.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from jaxmpc._params import LEVER_ARMS
@@ -138,7 +141,6 @@ def _cmd_run(args) -> int:
     import dataclasses
     import json
     import math
-    import os
 
     from jaxmpc._experiments import json_ready, simulate, summary
     from jaxmpc._scenario import LoopConfig, make_pushes, standing_start
@@ -200,6 +202,105 @@ def _cmd_reproduce(args) -> int:
     return 0
 
 
+def _add_sweep(sub) -> None:
+    p = sub.add_parser("sweep", help="Monte-Carlo disturbance sweep of closed-loop rollouts (docs/sweeps.md)",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("config", nargs="?", default=None, help="sweep TOML file (not with --resume)")
+    p.add_argument("--out", default=None, help="new or empty output folder")
+    p.add_argument("--resume", default=None, metavar="DIR", help="continue the sweep in DIR")
+    p.add_argument("--samples", type=int, default=None, help="override the config's number of rollouts")
+    p.add_argument("--processes", type=int, default=1, help="local worker processes, one pinned per core")
+    p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="jax.distributed coordinator, for a sweep across hosts (with --num-processes, --process-id)")
+    p.add_argument("--num-processes", type=int, default=None, help="processes of a multi-host sweep")
+    p.add_argument("--process-id", type=int, default=None, help="this process's id in a multi-host sweep")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-report", action="store_true", help="do not write DIR/report.md at the end")
+
+
+def _cmd_sweep(args) -> int:
+    import dataclasses
+    import time
+
+    from jaxmpc._sweep import launch_local, load_sweep, prepare_folder, run_sweep
+    from jaxmpc._sweep_config import load_sweep_config
+
+    if (args.config is None) == (args.resume is None):
+        raise ValueError("give a sweep CONFIG file with --out DIR, or --resume DIR")
+    if args.config is not None and args.out is None:
+        raise ValueError("--out is required with a CONFIG file")
+    out = args.out if args.resume is None else args.resume
+    config = load_sweep_config(args.config if args.config is not None else os.path.join(out, "sweep.toml"))
+    if args.samples is not None:
+        if args.resume is not None:
+            raise ValueError("--samples cannot change a sweep being resumed")
+        if args.samples < 1:
+            raise ValueError(f"--samples must be a positive integer, got {args.samples}")
+        config = dataclasses.replace(config, samples=args.samples)
+    if args.processes < 1:
+        raise ValueError(f"--processes must be a positive integer, got {args.processes}")
+    multi = (args.coordinator, args.num_processes, args.process_id)
+    if any(v is not None for v in multi) and not all(v is not None for v in multi):
+        raise ValueError("--coordinator, --num-processes and --process-id go together")
+    start = time.perf_counter()
+    if args.coordinator is not None:
+        if args.processes != 1:
+            raise ValueError("--processes launches local workers; with --coordinator run one process per call")
+        if not 0 <= args.process_id < args.num_processes:
+            raise ValueError(f"--process-id must be in [0, {args.num_processes}), got {args.process_id}")
+        import jax
+
+        jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                                   process_id=args.process_id)
+        run_sweep(config, out, resume=args.resume is not None or args.process_id != 0,
+                  process_id=args.process_id, num_processes=args.num_processes, progress=not args.no_progress)
+        if args.process_id != 0:
+            return 0
+    elif args.processes > 1:
+        prepare_folder(config, out, resume=args.resume is not None)
+        code = launch_local(out, args.processes, float32=args.float32, progress=not args.no_progress)
+        if code:
+            print(f"jaxmpc sweep: a worker exited with status {code}; finished chunks are kept: "
+                  f"jaxmpc sweep --resume {out}", file=sys.stderr)
+            return 1
+    else:
+        run_sweep(config, out, resume=args.resume is not None, progress=not args.no_progress)
+    wall = time.perf_counter() - start
+    results = load_sweep(out)
+    n = results["index"].size
+    print(f"jaxmpc sweep: {n} of {config.samples} rollouts in {out}; survived {results['survived'].mean():.1%}; "
+          f"{wall:.1f} s this run")
+    if not args.no_report and n == config.samples:
+        from jaxmpc._sweep_report import write_report
+
+        print(f"wrote {write_report(out)}")
+    return 0
+
+
+def compilation_cache_dir() -> str | None:
+    """Where the command keeps compiled programs (``None``: ``JAXMPC_CACHE_DIR=off``)."""
+    value = os.environ.get("JAXMPC_CACHE_DIR", "")
+    if value.lower() in ("off", "0", "none", "false"):
+        return None
+    if value:
+        return value
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "jaxmpc", "jax")
+
+
+def _use_compilation_cache(jax) -> None:
+    path = compilation_cache_dir()
+    if path is None:
+        return
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:
+        return  # an unwritable cache only costs compile time
+    jax.config.update("jax_compilation_cache_dir", path)
+    # Everything but trivial programs: the solver and the loop take seconds to compile.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the ``jaxmpc`` command line."""
     parser = argparse.ArgumentParser(prog="jaxmpc", description=__doc__.splitlines()[0])
@@ -209,13 +310,15 @@ def main(argv: list[str] | None = None) -> int:
     _add_solve(sub)
     _add_run(sub)
     _add_reproduce(sub)
+    _add_sweep(sub)
     args = parser.parse_args(argv)
     import jax
 
     jax.config.update("jax_enable_x64", not args.float32)
+    _use_compilation_cache(jax)
     try:
         return {"problem": _cmd_problem, "solve": _cmd_solve, "run": _cmd_run,
-                "reproduce": _cmd_reproduce}[args.command](args)
+                "reproduce": _cmd_reproduce, "sweep": _cmd_sweep}[args.command](args)
     except ValueError as err:
         print(f"jaxmpc {args.command}: error: {err}", file=sys.stderr)
         return 2

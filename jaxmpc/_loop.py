@@ -150,9 +150,25 @@ class PhaseSolve(NamedTuple):
     failed: Array  # () bool: status not SUCCESS, or a non-finite plan
 
 
-def _solve_phase(problem: Problem, init: Guess, config: LoopConfig) -> PhaseSolve:
-    """Solve and choose the plan to run: the solution, or the fallback after a failure."""
-    sol = solve(problem, config.solver, init)
+def _idle_solution(problem: Problem, init: Guess, config: LoopConfig) -> Solution:
+    """What a rollout that is not running gets instead of a solve: the reference plan, zero statistics."""
+    shapes = jax.eval_shape(lambda: solve(problem, config.solver, init))
+    zeros = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
+    ref = reference_plan(problem)
+    return zeros._replace(X=ref.X, U=ref.U, status=jnp.asarray(Status.SUCCESS, zeros.status.dtype))
+
+
+def _solve_phase(problem: Problem, init: Guess, running, config: LoopConfig) -> PhaseSolve:
+    """Solve and choose the plan to run: the solution, or the fallback after a failure.
+
+    A rollout that is not running (fallen or past its duration) skips the solve:
+    its results are unused.  One member at a time (``lax.map``, an unbatched
+    loop) the skip is real; under ``vmap`` ``lax.cond`` computes both branches,
+    which is why a non-running member is handed a benign problem
+    (:func:`_idle_inputs`) rather than its fallen state.
+    """
+    sol = lax.cond(running, lambda: solve(problem, config.solver, init),
+                   lambda: _idle_solution(problem, init, config))
     finite = jnp.all(jnp.isfinite(sol.X)) & jnp.all(jnp.isfinite(sol.U))
     failed = (sol.status != Status.SUCCESS) | ~finite
     use = ~failed if config.on_failure == "reference" else finite
@@ -277,7 +293,7 @@ def _division_loop(run: _PhaseRun, pre: _PreSolve, fallen0, scenario: Scenario, 
 
 def _phase_step(carry: _Carry, scenario: Scenario, config: LoopConfig):
     pre = _before_solve(carry, scenario, config)
-    return _after_solve(carry, scenario, config, pre, _solve_phase(pre.problem, pre.init, config))
+    return _after_solve(carry, scenario, config, pre, _solve_phase(pre.problem, pre.init, pre.running, config))
 
 
 def _before_solve(carry: _Carry, scenario: Scenario, config: LoopConfig) -> _PreSolve:
@@ -458,7 +474,7 @@ def closed_loop_batch(scenario: Scenario, config: LoopConfig, chunk: int) -> Rol
 
     def body(c, _):
         pre = jax.vmap(lambda cc, sc: _before_solve(cc, sc, config))(c, scenario)
-        solved = map_batch(lambda a: _solve_phase(a[0], a[1], config), (pre.problem, pre.init), chunk)
+        solved = map_batch(lambda a: _solve_phase(*a, config=config), (pre.problem, pre.init, pre.running), chunk)
         c, record = jax.vmap(lambda cc, sc, pp, so: _after_solve(cc, sc, config, pp, so))(c, scenario, pre, solved)
         return c, jax.vmap(lambda r: _outputs(r, config))(record)
 
