@@ -69,11 +69,13 @@ def main(argv=None) -> int:
     started = time.strftime("%Y-%m-%d %H:%M:%S %Z")
     work = pathlib.Path(args.out or tempfile.mkdtemp(prefix="jaxmpc-sweep-bench-"))
     work.mkdir(parents=True, exist_ok=True)
-    cache = tempfile.mkdtemp(prefix="jaxmpc-cache-")  # cold: empty
     plan = ([(args.samples, "cold"), (args.samples, "warm")] if args.samples else
-            [(1000, "cold"), (1000, "warm"), (None, "warm")])
+            [(1000, "cold"), (None, "cold"), (1000, "warm"), (None, "warm")])
     rows = []
+    cache = None
     for k, (samples, state) in enumerate(plan):
+        if state == "cold":
+            cache = tempfile.mkdtemp(prefix="jaxmpc-cache-")  # an empty compilation cache
         out = work / f"trot_{samples or 'full'}_{state}_{k}"
         r = run(TROT, out, samples=samples, processes=args.processes, cache=cache)
         r.update(state=state, out=out)
@@ -92,7 +94,7 @@ def main(argv=None) -> int:
     if args.samples:
         return 0
     info = _machine.machine_info()
-    full = rows[-1]
+    full = rows[-1]  # the warm full-size run
     lines = ["# Sweeps: `jaxmpc sweep` end to end", "",
              f"Written by `{info['script']}` on {started}, commit `{info['git_commit']}` (git describe --always "
              "--dirty). Do not edit by hand.", "",
@@ -100,8 +102,8 @@ def main(argv=None) -> int:
              f"The trot push sweep (`benchmarks/sweeps/trot_push.toml`: 1 m/s, 5 s rollouts, one push of 0–60 N s in "
              f"any ground-plane direction at a uniformly random time in 1–3 s), float64, {args.processes} worker "
              "processes pinned one per core (`--processes`), chunks of 256 rollouts. Wall time from launch to exit: "
-             "imports, compilation, writing every chunk and the report. Cold: empty compilation cache; warm: the "
-             "cache of the runs before.", "",
+             "imports, compilation, writing every chunk and the report. Cold: an empty compilation cache; warm: the "
+             "cache the cold run before it filled.", "",
              "| rollouts | cache | wall (s) | rollouts/s | robot-s/s | peak memory per process (MiB) | survival [95 %] |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:

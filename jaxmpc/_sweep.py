@@ -9,7 +9,7 @@ Layout of a sweep folder ``DIR`` (format ``jaxmpc-sweep-1``, docs/sweeps.md):
   indices ``[N·chunk, (N+1)·chunk)``.  Written to a temporary name and
   renamed, so a killed sweep never leaves half a chunk.
 
-Chunk ``N`` is run by process ``N mod P``; every chunk is one call of one
+Processes claim chunks one at a time (an atomic file create); every chunk is one call of one
 compiled program (a short last chunk is padded and the padding dropped), and
 rollout ``i``'s draws depend on ``(seed, i)`` alone, so the results do not
 depend on the chunk size, the number of processes or where a sweep was
@@ -119,8 +119,9 @@ def prepare_folder(config: SweepConfig, out: str, *, resume: bool) -> None:
         _atomic_write(os.path.join(out, "meta.json"),
                       lambda fh: fh.write(json.dumps(sweep_meta(config), indent=2).encode()))
     os.makedirs(os.path.join(out, "chunks"), exist_ok=True)
-    for stale in glob.glob(os.path.join(out, "chunks", ".tmp-*")):
-        os.unlink(stale)  # a chunk killed while being written: it is run again
+    chunks = os.path.join(out, "chunks")
+    for stale in glob.glob(os.path.join(chunks, ".tmp-*")) + glob.glob(os.path.join(chunks, ".claim-*")):
+        os.unlink(stale)  # a chunk killed while being written, or claimed and not finished: it runs again
 
 
 def done_chunks(out: str) -> set[int]:
@@ -185,14 +186,33 @@ def _write_chunk(out: str, chunk: int, cols: dict) -> None:
     _atomic_write(path, lambda fh: np.savez(fh, **cols))
 
 
+def _claim(out: str, chunk: int) -> bool:
+    """Claim a chunk for this process (atomic create): with several processes each chunk runs once."""
+    try:
+        fd = os.open(os.path.join(out, "chunks", f".claim-{chunk:06d}"), os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        return False
+    os.close(fd)
+    return True
+
+
+def _rollouts_done(config: SweepConfig, out: str) -> int:
+    return sum(chunk_indices(config, c).size for c in done_chunks(out))
+
+
 def run_sweep(config: SweepConfig, out: str, *, resume: bool = False, process_id: int = 0, num_processes: int = 1,
-              progress: bool = True, log=print) -> dict:
-    """Run (or resume) the chunks of this process; returns timing figures of this process.
+              progress: bool = True) -> dict:
+    """Run (or resume) a sweep into the folder ``out``; returns this process's figures.
 
     With ``num_processes > 1`` ``jax.distributed`` must be initialised (see
-    ``jaxmpc sweep``): chunk N is run by process ``N mod num_processes`` and the
-    processes meet at a barrier at the end.  Only process 0 prepares the
-    folder; the others wait for it at a first barrier.
+    ``jaxmpc sweep``): only process 0 prepares the folder (the others wait for
+    it at a barrier), every process then claims chunks one at a time until none
+    is left (so a slower core or host takes fewer), and all meet at a barrier
+    at the end.  Which process ran a chunk does not change its results.
+
+    Returns:
+        ``{"rollouts", "chunks", "wall_s", "first_chunk_s", "compiles"}`` of this
+        process (``compiles``: new compilations of the batched loop, 1 at most).
     """
     if process_id == 0:
         prepare_folder(config, out, resume=resume)
@@ -200,37 +220,39 @@ def run_sweep(config: SweepConfig, out: str, *, resume: bool = False, process_id
         _barrier("jaxmpc-sweep-prepared")
     weights = load_weights(config.weights)
     loop = loop_config(config)
-    todo = [c for c in range(process_id, _n_chunks(config), num_processes) if c not in done_chunks(out)]
-    total = sum(chunk_indices(config, c).size for c in todo)
+    n_chunks = _n_chunks(config)
     bar = None
-    if progress and process_id == 0 and todo:
+    if progress and process_id == 0:
         from tqdm import tqdm
 
-        bar = tqdm(total=total * num_processes, unit="rollout", desc="sweep", dynamic_ncols=True, smoothing=0.1)
-    survived = n_done = 0
-    compile_s = None
+        bar = tqdm(total=config.samples, initial=_rollouts_done(config, out), unit="rollout", desc="sweep",
+                   dynamic_ncols=True, smoothing=0.1)
+    survived = n_done = chunks = 0
+    first_chunk_s = None
     start = time.perf_counter()
     sizes_before = closed_loop_batch_jit._cache_size()
-    for k, c in enumerate(todo):
+    for c in range(n_chunks):
+        if c in done_chunks(out) or not _claim(out, c):
+            continue
         t0 = time.perf_counter()
         cols = run_chunk(config, c, loop, weights)
         _write_chunk(out, c, cols)
-        if compile_s is None:
-            compile_s = time.perf_counter() - t0
+        first_chunk_s = time.perf_counter() - t0 if first_chunk_s is None else first_chunk_s
+        chunks += 1
         n_done += cols["index"].size
         survived += int(cols["survived"].sum())
         if bar is not None:
-            elapsed = time.perf_counter() - start
-            bar.update(cols["index"].size * num_processes)
-            bar.set_postfix_str(f"survived {survived / n_done:.1%}, "
-                                f"{n_done * num_processes * config.duration / elapsed:.0f} robot-s/s")
+            bar.n = _rollouts_done(config, out)  # every process's chunks
+            rate = (bar.n - bar.initial) * config.duration / (time.perf_counter() - start)
+            bar.set_postfix_str(f"survived {survived / n_done:.1%} (this process), {rate:.0f} robot-s/s")
     if bar is not None:
+        bar.n = _rollouts_done(config, out)
         bar.close()
     wall = time.perf_counter() - start
     compiles = closed_loop_batch_jit._cache_size() - sizes_before
     if num_processes > 1:
         _barrier("jaxmpc-sweep-done")
-    return {"rollouts": n_done, "chunks": len(todo), "wall_s": wall, "first_chunk_s": compile_s or 0.0,
+    return {"rollouts": n_done, "chunks": chunks, "wall_s": wall, "first_chunk_s": first_chunk_s or 0.0,
             "compiles": compiles}
 
 

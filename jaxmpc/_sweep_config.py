@@ -280,9 +280,11 @@ def validate_sweep_config(c: SweepConfig) -> None:
                              f"{_range_text(low, high, low_open)}: use uniform or a grid")
         if (low is not None and (lo <= low if low_open else lo < low)) or (high is not None and hi > high):
             raise ValueError(f"{key} must stay in {_range_text(low, high, low_open)}, got {d.kind} {list(d.params)}")
-    if c.push.time_unit == "s" and c.push.time.support()[1] >= c.duration:
-        raise ValueError(f"push.time must be before sweep.duration ({c.duration} s), "
-                         f"got up to {c.push.time.support()[1]} s")
+    latest = c.push.time.support()[1] * (1.0 if c.push.time_unit == "s" else float(GAITS[c.gait].period))
+    pushed = any(d.support() != (0.0, 0.0) for k, d in c.dists().items()
+                 if k.startswith("push.") and k not in ("push.direction", "push.time"))
+    if latest >= c.duration and pushed:
+        raise ValueError(f"push.time must be before sweep.duration ({c.duration} s), got up to {latest:g} s")
 
 
 def _range_text(low, high, low_open) -> str:
