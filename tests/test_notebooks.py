@@ -17,13 +17,15 @@ import sys
 import nbformat
 import pytest
 from nbclient import NotebookClient
+from scipy.stats import binomtest
 
 NOTEBOOK_DIR = pathlib.Path(__file__).resolve().parents[1] / "notebooks"
 NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("*.ipynb"))
 
 # Small sizes for the test run. The duration does not change the compiled
-# programs, and compiling them takes most of the time.
-SMALL = {"JAXMPC_NB_DURATION": "1.0"}
+# programs, and compiling them takes most of the time. 16 push-sweep samples are
+# one chunk of 16: the push sweep compiles two programs (chunks of 16 and of 3).
+SMALL = {"JAXMPC_NB_DURATION": "1.0", "JAXMPC_NB_SAMPLES": "16"}
 # Without XLA's CPU backend (LLVM) optimisation the batched loop compiles in
 # about a third less time (26 s instead of 39 s on 2 loaded cores). The test
 # kernel only has to run the notebook, not run it fast.
@@ -57,6 +59,25 @@ print(%r + _json.dumps({"duration": DURATION, "base": _numbers(base), "soft": _n
                          "batch": _numbers(rollouts), "speeds": list(speeds),
                          "mean_pitch": {k: float(series(r)[1].mean()) for k, r in runs.items()},
                          "figures": sorted(p.name for p in OUT.iterdir())}))
+""" % _PROBE_TAG,
+    "02_push_sweep.ipynb": """
+import json as _json
+
+_columns = ("index", "survived", "fall_time", "push_applied_time", "push.impulse", "push.direction", "push.time",
+            "solves", "failures")
+_mismatch_results = jaxmpc.load_sweep(SWEEP_MISMATCH)
+print(%r + _json.dumps({
+    "duration": DURATION, "samples": SAMPLES, "chunk": CHUNK, "toml_matches": toml_matches, "stats": stats,
+    "wall": wall, "columns": {c: results[c].tolist() for c in _columns},
+    "survival": {"k": k, "n": n, "low": low, "high": high}, "summary": summary, "figures": figures,
+    "pushes_near": pushes_near, "comparison": comparison, "chunk_independent": chunk_independent,
+    "again": {"samples": again.samples, "chunk": again.chunk, "stats": again_stats,
+              "index": results_again["index"].tolist()},
+    "mismatch": {"stats": mismatch_stats, "summary": mismatch_summary,
+                 "figures": sorted(p.name for p in (SWEEP_MISMATCH / "figures").iterdir()),
+                 "columns": {c: _mismatch_results[c].tolist()
+                             for c in ("index", "push_applied_time", "mismatch.mass", "mismatch.inertia")}},
+    "out_files": sorted(p.name for p in OUT.iterdir() if p.is_file())}))
 """ % _PROBE_TAG,
 }
 
@@ -165,4 +186,97 @@ def _check_quickstart(n):
     assert n["figures"] == ["batch_footfalls.png", "trot_states.png"]
 
 
-_CHECKS = {"01_quickstart.ipynb": _check_quickstart}
+# The push sweep at JAXMPC_NB_SAMPLES=16, JAXMPC_NB_DURATION=1: pushes at 0.2-0.6 s, applied at the next trot phase
+# start (0.25 s phases). Measured (seed 0): 10 of 16 survived; every push up to 29.2 N s survived, every one from
+# 41.4 N s fell, and in between the direction decided (38.3 N s forward and 40.6 N s backward survived, 29.6 N s
+# towards 45 degrees fell). The bounds below leave room on both sides.
+PUSH_SWEEP_PHASE = 0.25  # s, a trot phase
+PUSH_SWEEP_SURVIVES_UP_TO = 20.0  # N s
+PUSH_SWEEP_FALLS_FROM = 45.0  # N s
+PUSH_SWEEP_WILSON_TOL = 1e-12
+PUSH_SWEEP_CARDINAL = {"forward": 0.0, "left": 90.0, "backward": 180.0, "right": 270.0}
+
+
+def _check_push_sweep(n):
+    duration, samples = float(SMALL["JAXMPC_NB_DURATION"]), int(SMALL["JAXMPC_NB_SAMPLES"])
+    assert n["duration"] == duration and n["samples"] == samples and n["chunk"] == min(256, samples)
+    assert n["toml_matches"]  # the hand-written TOML reads back to the Python SweepConfig
+    st = n["stats"]
+    assert st["rollouts"] == samples and st["chunks"] == -(-samples // n["chunk"]) and st["compiles"] == 1, st
+    assert 0 < st["first_chunk_s"] <= st["wall_s"] <= n["wall"]
+
+    c = n["columns"]
+    assert c["index"] == list(range(samples))  # one row per rollout, sorted by index
+    survived = c["survived"]
+    k = sum(survived)
+    s = n["survival"]
+    assert s["n"] == samples and s["k"] == k
+    assert 0.0 <= s["low"] <= k / samples <= s["high"] <= 1.0
+    ci = binomtest(k, samples).proportion_ci(method="wilson")
+    assert s["low"] == pytest.approx(ci.low, abs=PUSH_SWEEP_WILSON_TOL)
+    assert s["high"] == pytest.approx(ci.high, abs=PUSH_SWEEP_WILSON_TOL)
+    summary = n["summary"]
+    assert summary["rollouts"] == samples and summary["pushed"] == samples
+    assert summary["survival"]["n"] == samples and summary["survival"]["survived"] == k
+    assert summary["survival"]["rate"] == k / samples
+    assert summary["survival"]["low"] == pytest.approx(s["low"], abs=PUSH_SWEEP_WILSON_TOL)
+    assert summary["survival"]["high"] == pytest.approx(s["high"], abs=PUSH_SWEEP_WILSON_TOL)
+
+    for i in range(samples):
+        J, angle, t, applied, fall = (c[key][i] for key in ("push.impulse", "push.direction", "push.time",
+                                                             "push_applied_time", "fall_time"))
+        assert 0.0 <= J < 60.0 and 0.0 <= angle < 360.0 and 0.2 * duration <= t < 0.6 * duration, i
+        # Applied at the first phase start at or after the push time.
+        assert 0.0 <= applied - t < PUSH_SWEEP_PHASE, i
+        assert applied / PUSH_SWEEP_PHASE == pytest.approx(round(applied / PUSH_SWEEP_PHASE), abs=1e-9), i
+        if survived[i]:
+            assert fall == math.inf, i
+        else:
+            assert applied <= fall <= duration + 1e-9, i  # nothing else disturbs the trot
+        if J <= PUSH_SWEEP_SURVIVES_UP_TO:
+            assert survived[i], (i, J)
+        if J >= PUSH_SWEEP_FALLS_FROM:
+            assert not survived[i], (i, J)
+        assert c["solves"][i] >= 1 and 0 <= c["failures"][i] <= c["solves"][i], i
+
+    # J95: one entry per direction, over the pushes within 22.5 degrees; no estimate (null) where none fell.
+    j95 = summary["impulse_95"]
+    assert set(j95) == set(PUSH_SWEEP_CARDINAL) == set(n["pushes_near"])
+    for name, angle in PUSH_SWEEP_CARDINAL.items():
+        near = [i for i in range(samples) if abs((c["push.direction"][i] - angle + 180.0) % 360.0 - 180.0) <= 22.5]
+        r = j95[name]
+        assert r["n"] == len(near) == n["pushes_near"][name], name
+        assert r["tried"] == (max(c["push.impulse"][i] for i in near) if near else 0.0), name
+        if all(survived[i] for i in near):  # no fall: "> tried" (or no pushes at all)
+            assert r["estimate"] is None, (name, r)
+        else:
+            assert r["estimate"] is not None and 0.0 <= r["estimate"], (name, r)
+    assert n["figures"] == ["histograms.png", "region.png", "survival_vs_impulse.png"]
+
+    # The first rollouts again in chunks of 3: a second program, the same draws and outcomes.
+    a = n["again"]
+    assert a["samples"] == min(8, samples) and a["chunk"] == 3 and a["index"] == list(range(a["samples"]))
+    assert a["stats"]["compiles"] == 1 and a["stats"]["chunks"] == -(-a["samples"] // 3)
+    comparison = n["comparison"]
+    assert set(comparison) >= set(c) and n["chunk_independent"]
+    for key, cmp in comparison.items():
+        assert cmp["holds"], (key, cmp)
+        assert cmp["exact"] == (key.startswith(("push.", "mismatch.", "noise.")) or key in (
+            "index", "survived", "solves", "failures", "iterations_max")), key
+        assert cmp["max_rel_diff"] <= (0.0 if cmp["exact"] else 1e-9), (key, cmp)
+
+    # The mismatch sweep reuses the push sweep's program (same gait, duration and chunk size).
+    m = n["mismatch"]
+    rollouts = min(samples, 2 * n["chunk"])
+    assert m["stats"]["compiles"] == 0 and m["stats"]["rollouts"] == rollouts
+    mc = m["columns"]
+    assert mc["index"] == list(range(rollouts))
+    assert all(math.isnan(t) for t in mc["push_applied_time"])  # no push
+    assert all(0.5 <= x < 1.5 for x in mc["mismatch.mass"] + mc["mismatch.inertia"])
+    ms = m["summary"]["survival"]
+    assert ms["n"] == rollouts and 0.0 <= ms["low"] <= ms["rate"] <= ms["high"] <= 1.0
+    assert "impulse_95" not in m["summary"] and m["figures"] == ["histograms.png", "mismatch.png"]
+    assert n["out_files"] == ["push_sweep_survival.png", "trot_push.toml"]
+
+
+_CHECKS = {"01_quickstart.ipynb": _check_quickstart, "02_push_sweep.ipynb": _check_push_sweep}
