@@ -11,7 +11,7 @@ Each run is the command line itself (``python -m jaxmpc sweep CONFIG --out DIR
 compilation, every chunk written, the report.  "Cold" runs start with an empty
 compilation cache (``JAXMPC_CACHE_DIR`` a new folder), "warm" ones reuse it.
 Peak memory is the largest resident set of any process of the run (getrusage
-of the children).  Writes the ``sweep`` section of ``benchmarks/RESULTS.md``
+of a wrapper process's children, one wrapper per run).  Writes the ``sweep`` section of ``benchmarks/RESULTS.md``
 and copies each full sweep's ``report.md`` figures under
 ``benchmarks/sweeps/results/``.
 """
@@ -22,7 +22,6 @@ import argparse
 import json
 import os
 import pathlib
-import resource
 import shutil
 import subprocess
 import sys
@@ -42,19 +41,22 @@ def run(config: pathlib.Path, out: pathlib.Path, *, samples: int | None, process
     """One ``jaxmpc sweep`` from launch to exit in a fresh process tree."""
     cmd = [sys.executable, "-m", "jaxmpc", "sweep", str(config), "--out", str(out), "--processes", str(processes),
            "--no-progress"] + (["--samples", str(samples)] if samples else [])
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    # A wrapper process per run, so that its children's peak resident set is this run's alone.
+    wrapper = ("import resource, subprocess, sys; r = subprocess.run(sys.argv[1:]); "
+               "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, file=sys.stderr); sys.exit(r.returncode)")
     t0 = time.perf_counter()
-    res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "JAXMPC_CACHE_DIR": cache})
+    res = subprocess.run([sys.executable, "-c", wrapper, *cmd], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                         text=True, env={**os.environ, "JAXMPC_CACHE_DIR": cache})
     wall = time.perf_counter() - t0
     if res.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{res.stderr[-3000:]}")
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    peak = int(res.stderr.strip().splitlines()[-1])  # KiB (Linux), the largest process of the run
     with open(out / "summary.json") as fh:
         summary = json.load(fh)
     n = summary["rollouts"]
     duration = summary["config"]["duration"]
     return {"command": " ".join(["jaxmpc"] + cmd[3:]), "rollouts": n, "wall_s": wall, "rollouts_per_s": n / wall,
-            "robot_s_per_s": n * duration / wall, "peak_rss_mib": max(peak, before) / 1024.0, "summary": summary}
+            "robot_s_per_s": n * duration / wall, "peak_rss_mib": peak / 1024.0, "summary": summary}
 
 
 def main(argv=None) -> int:
@@ -64,7 +66,11 @@ def main(argv=None) -> int:
     ap.add_argument("--mismatch", action="store_true", help="also run the model-mismatch sweeps")
     ap.add_argument("--out", default=None, help="keep the sweep folders here")
     args = ap.parse_args(argv)
+    import jax
+
     from benchmarks import _machine
+
+    jax.config.update("jax_enable_x64", True)  # as the sweeps themselves run (the command's default), for the table
 
     started = time.strftime("%Y-%m-%d %H:%M:%S %Z")
     work = pathlib.Path(args.out or tempfile.mkdtemp(prefix="jaxmpc-sweep-bench-"))
@@ -111,7 +117,8 @@ def main(argv=None) -> int:
         lines.append(f"| {r['rollouts']} | {r['state']} | {r['wall_s']:.1f} | {r['rollouts_per_s']:.1f} | "
                      f"{r['robot_s_per_s']:.0f} | {r['peak_rss_mib']:.0f} | {s['rate']:.1%} "
                      f"[{s['low']:.1%}, {s['high']:.1%}] |")
-    lines += ["", f"Command: `{full['command'].replace(str(work), 'DIR')}`.", "",
+    command = full["command"].replace(str(work), "DIR").replace(str(ROOT) + os.sep, "")
+    lines += ["", f"Command: `{command}`.", "",
               f"## Recovery region of the {full['rollouts']}-rollout trot sweep", "",
               "Largest impulse survived with probability ≥ 95 % per direction (logistic fit over the pushes "
               "within ±22.5°, 95 % bootstrap interval; `jaxmpc.write_sweep_report`):", "",
@@ -143,7 +150,8 @@ def main(argv=None) -> int:
     start = lines.index(next(line for line in lines if line.startswith("## Recovery region")))
     region = [f"Measured by `benchmarks/sweep.py` on {started}, commit `{info['git_commit']}`; "
               f"{full['rollouts']} rollouts in {full['wall_s']:.0f} s ({args.processes} processes, warm cache).", ""]
-    region += [line for line in lines[start + 2:] if not line.startswith("## Model")]
+    stop = lines.index(next(line for line in lines if line.startswith("Figures and report")))
+    region += lines[start + 2:stop + 1]
     _machine.write_section(ROOT / "docs" / "sweeps.md", "sweep_region", "\n".join(region))
     return 0
 

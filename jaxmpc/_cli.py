@@ -214,6 +214,9 @@ def _add_sweep(sub) -> None:
                    help="jax.distributed coordinator, for a sweep across hosts (with --num-processes, --process-id)")
     p.add_argument("--num-processes", type=int, default=None, help="processes of a multi-host sweep")
     p.add_argument("--process-id", type=int, default=None, help="this process's id in a multi-host sweep")
+    p.add_argument("--distributed", action="store_true",
+                   help="jax.distributed.initialize() with JAX's own cluster detection (e.g. SLURM) instead of "
+                        "--coordinator/--num-processes/--process-id")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-report", action="store_true", help="do not write DIR/report.md at the end")
 
@@ -243,15 +246,24 @@ def _cmd_sweep(args) -> int:
     if any(v is not None for v in multi) and not all(v is not None for v in multi):
         raise ValueError("--coordinator, --num-processes and --process-id go together")
     start = time.perf_counter()
+    if args.distributed:
+        if args.coordinator is not None or args.processes != 1:
+            raise ValueError("--distributed detects the cluster itself: not with --coordinator or --processes")
+        import jax
+
+        jax.distributed.initialize()
+        args.coordinator = "auto"
+        args.num_processes, args.process_id = jax.process_count(), jax.process_index()
     if args.coordinator is not None:
         if args.processes != 1:
             raise ValueError("--processes launches local workers; with --coordinator run one process per call")
         if not 0 <= args.process_id < args.num_processes:
             raise ValueError(f"--process-id must be in [0, {args.num_processes}), got {args.process_id}")
-        import jax
+        if not args.distributed:
+            import jax
 
-        jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
-                                   process_id=args.process_id)
+            jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                                       process_id=args.process_id)
         run_sweep(config, out, resume=args.resume is not None or args.process_id != 0,
                   process_id=args.process_id, num_processes=args.num_processes, progress=not args.no_progress)
         if args.process_id != 0:

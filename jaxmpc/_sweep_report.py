@@ -53,7 +53,7 @@ def plot_region(results: dict, path: str) -> str:
     ax.set_theta_zero_location("N")  # forward up, left to the left
     ax.set_theta_direction(1)
     ax.set_title("survival by push direction and impulse (N s)\nforward up, left to the left", fontsize=9)
-    fig.colorbar(mesh, ax=ax, label="survival", shrink=0.8)
+    fig.colorbar(mesh, ax=ax, label="survival", shrink=0.8, pad=0.12)  # pad: room for the 270° label
     fig.savefig(path, dpi=_DPI)
     return path
 
