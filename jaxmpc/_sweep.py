@@ -231,8 +231,9 @@ def run_sweep(config: SweepConfig, out: str, *, resume: bool = False, process_id
     first_chunk_s = None
     start = time.perf_counter()
     sizes_before = closed_loop_batch_jit._cache_size()
+    done = done_chunks(out)  # before this run; chunks other processes finish meanwhile hold claims
     for c in range(n_chunks):
-        if c in done_chunks(out) or not _claim(out, c):
+        if c in done or not _claim(out, c):
             continue
         t0 = time.perf_counter()
         cols = run_chunk(config, c, loop, weights)
