@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax.numpy as jnp
 import numpy as np
 
 from jaxmpc._experiments import resolve_config
@@ -116,8 +117,6 @@ def load_weights(path: str | None) -> Weights:
 
 def phase_speed_error(record: PhaseRecord):
     """What a sweep keeps of each phase (``LoopConfig.save_fn``): enough for the time to recover."""
-    import jax.numpy as jnp
-
     return {"time": record.time, "running": record.running,
             "speed_error": jnp.max(jnp.abs(record.speed_error)), "fallen": record.fallen[-1],
             "pushed": jnp.any(record.push != 0)}
