@@ -114,7 +114,7 @@ def prepare_folder(config: SweepConfig, out: str, *, resume: bool) -> None:
     else:
         if os.path.exists(out) and (not os.path.isdir(out) or os.listdir(out)):
             raise ValueError(f"--out {out}: exists and is not an empty folder (use --resume {out} to continue it)")
-        os.makedirs(os.path.join(out, "chunks"), exist_ok=True)
+        os.makedirs(out, exist_ok=True)
         _atomic_write(toml_path, lambda fh: fh.write(sweep_config_to_toml(config).encode()))
         _atomic_write(os.path.join(out, "meta.json"),
                       lambda fh: fh.write(json.dumps(sweep_meta(config), indent=2).encode()))

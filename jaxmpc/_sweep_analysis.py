@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["CARDINAL", "Impulse95", "impulse_95", "region", "survival", "wilson"]
+__all__ = ["CARDINAL", "WINDOW", "Impulse95", "angle_distance", "impulse_95", "region", "survival", "wilson"]
 
 #: The four directions reported by name, degrees.
 CARDINAL = {"forward": 0.0, "left": 90.0, "backward": 180.0, "right": 270.0}
@@ -20,6 +20,8 @@ CARDINAL = {"forward": 0.0, "left": 90.0, "backward": 180.0, "right": 270.0}
 _Z95 = 1.959963984540054
 _LOGIT_95 = math.log(0.95 / 0.05)
 _BOOTSTRAP = 200
+#: Half-width of the direction window of J95 and of the per-direction curves, degrees.
+WINDOW = 22.5
 
 
 def wilson(successes, trials, z: float = _Z95):
@@ -42,7 +44,8 @@ def survival(survived) -> dict:
             "low": float(low), "high": float(high)}
 
 
-def _angle_distance(a, b):
+def angle_distance(a, b):
+    """|a − b| in degrees on the circle (0 to 180)."""
     return np.abs((np.asarray(a) - b + 180.0) % 360.0 - 180.0)
 
 
@@ -105,7 +108,7 @@ class Impulse95(NamedTuple):
     tried: float  # the largest impulse among them
 
 
-def impulse_95(results: dict, direction: float, *, window: float = 22.5, seed: int = 0) -> Impulse95:
+def impulse_95(results: dict, direction: float, *, window: float = WINDOW, seed: int = 0) -> Impulse95:
     """:class:`Impulse95` from the pushes within ``window`` degrees of ``direction``.
 
     Survival against impulse is fitted with a logistic curve
@@ -114,7 +117,7 @@ def impulse_95(results: dict, direction: float, *, window: float = 22.5, seed: i
     pushes.  With no fall among them the estimate is ``inf`` (more than
     ``tried``); with every rollout fallen it is 0.
     """
-    near = _angle_distance(results["push.direction"], direction) <= window
+    near = angle_distance(results["push.direction"], direction) <= window
     J = np.asarray(results["push.impulse"])[near].astype(np.float64)
     y = np.asarray(results["survived"], bool)[near].astype(np.float64)
     tried = float(J.max()) if J.size else 0.0

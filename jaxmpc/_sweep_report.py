@@ -16,7 +16,7 @@ import os
 import numpy as np
 
 from jaxmpc._sweep import load_sweep
-from jaxmpc._sweep_analysis import CARDINAL, impulse_95, region, survival, wilson
+from jaxmpc._sweep_analysis import CARDINAL, WINDOW, angle_distance, impulse_95, region, survival, wilson
 from jaxmpc._sweep_config import load_sweep_config
 
 __all__ = ["write_report"]
@@ -63,7 +63,7 @@ def plot_curves(results: dict, path: str) -> str:
     fig = _figure(figsize=(7, 4))
     ax = fig.add_subplot()
     for name, angle in CARDINAL.items():
-        near = np.abs((results["push.direction"] - angle + 180.0) % 360.0 - 180.0) <= 22.5
+        near = angle_distance(results["push.direction"], angle) <= WINDOW
         J, s = results["push.impulse"][near], results["survived"][near]
         if not J.size:
             continue
@@ -131,9 +131,9 @@ def _fmt_interval(v, lo, hi) -> str:
     return f"{v:.1f} [{bound(lo)}, {bound(hi)}]"
 
 
-def summarize(out: str) -> dict:
-    """The report's numbers (also written to ``DIR/summary.json``)."""
-    results = load_sweep(out)
+def summarize(out: str, results: dict | None = None) -> dict:
+    """The report's numbers (also written to ``DIR/summary.json``); ``results``: :func:`load_sweep` of ``out``."""
+    results = load_sweep(out) if results is None else results
     config = load_sweep_config(os.path.join(out, "sweep.toml"))
     pushed = np.isfinite(results["push_applied_time"])
     rec = results["recover_time"][pushed]
@@ -177,7 +177,7 @@ def write_report(out: str) -> str:
         meta = json.load(fh)
     figures = os.path.join(out, "figures")
     os.makedirs(figures, exist_ok=True)
-    s = summarize(out)
+    s = summarize(out, results)
     sv = s["survival"]
     c = s["config"]
     lines = [f"# Sweep: {c['gait']} at {c['speed']} m/s, {c['duration']} s rollouts", "",
@@ -195,7 +195,7 @@ def write_report(out: str) -> str:
         plot_curves(results, os.path.join(figures, "survival_vs_impulse.png"))
         lines += ["## Recovery region", "",
                   "Largest impulse survived with probability ≥ 95 % (logistic fit of survival against impulse over "
-                  "the pushes within ±22.5° of the direction; 95 % bootstrap interval):", "",
+                  f"the pushes within ±{WINDOW:g}° of the direction; 95 % bootstrap interval):", "",
                   "| direction | J95 (N s) [95 % interval] | pushes | largest tried (N s) |", "| --- | --- | --- | --- |"]
         for name, r in s["impulse_95"].items():
             lines.append(f"| {name} | {_fmt_interval(r['estimate'], r['low'], r['high'])} | {r['n']} | "
