@@ -246,6 +246,7 @@ def _cmd_sweep(args) -> int:
     if any(v is not None for v in multi) and not all(v is not None for v in multi):
         raise ValueError("--coordinator, --num-processes and --process-id go together")
     start = time.perf_counter()
+    where = ""
     if args.distributed:
         if args.coordinator is not None or args.processes != 1:
             raise ValueError("--distributed detects the cluster itself: not with --coordinator or --processes")
@@ -276,12 +277,13 @@ def _cmd_sweep(args) -> int:
                   f"jaxmpc sweep --resume {out}", file=sys.stderr)
             return 1
     else:
-        run_sweep(config, out, resume=args.resume is not None, progress=not args.no_progress)
+        stats = run_sweep(config, out, resume=args.resume is not None, progress=not args.no_progress)
+        where = f" on {stats['devices']} devices" if stats["devices"] > 1 else ""
     wall = time.perf_counter() - start
     results = load_sweep(out)
     n = results["index"].size
     print(f"jaxmpc sweep: {n} of {config.samples} rollouts in {out}; survived {results['survived'].mean():.1%}; "
-          f"{wall:.1f} s this run")
+          f"{wall:.1f} s this run{where}")
     if not args.no_report and n == config.samples:
         from jaxmpc._sweep_report import write_report
 

@@ -31,8 +31,8 @@ from jaxmpc._solver import solve_jit
 from jaxmpc._solver_types import Guess
 from jaxmpc._validation import check_choice, check_type, is_traced
 
-__all__ = ["closed_loop_batch_jit", "closed_loop_jit", "json_ready", "prepare", "replay_problems", "resolve_config",
-           "simulate", "simulate_batch", "summary", "time_solves"]
+__all__ = ["batch_programs", "closed_loop_batch_jit", "closed_loop_jit", "json_ready", "prepare", "replay_problems",
+           "resolve_config", "simulate", "simulate_batch", "summary", "time_solves"]
 
 
 def _unique_tables(table: GaitTable, batch: tuple[int, ...]) -> list[GaitTable]:
@@ -173,7 +173,7 @@ def simulate(scenario: Scenario, config: LoopConfig = LoopConfig(), *, timing: s
 
 
 def simulate_batch(scenario: Scenario, config: LoopConfig = LoopConfig(), *, timing: str = "none",
-                   chunk: int | str | None = "auto") -> Rollout:
+                   chunk: int | str | None = "auto", devices=None) -> Rollout:
     """Run a batch of rollouts in one compiled program.
 
     Args:
@@ -188,15 +188,86 @@ def simulate_batch(scenario: Scenario, config: LoopConfig = LoopConfig(), *, tim
             CPU, where each solve then stops at its own iteration count, the
             whole batch on an accelerator (:func:`jaxmpc.batch_chunk`).
             Results do not depend on it.
+        devices: ``None`` (default): the default device; ``"local"``: every
+            device of this process (``jax.local_devices()``); or a sequence of
+            devices.  With more than one the batch is split over a
+            one-axis device mesh (``jax.shard_map``; padded to a multiple of
+            the device count, the padding dropped) and ``chunk`` applies to
+            each device's share.  Results do not depend on it.
 
     Returns:
         A :class:`Rollout` with a leading batch axis on every array.
     """
     if timing not in _TIMINGS or timing == "per_solve":
         raise ValueError(f"timing must be 'none' or 'total' for a batch, got {timing!r}")
+    devices = _check_devices(devices)
     scenario, config = prepare(scenario, config, batched=True)
-    chunk = batch_chunk(chunk, int(np.shape(scenario.gait.n_phases)[0]))
-    return _run_timed(functools.partial(closed_loop_batch_jit, chunk=chunk), scenario, config, timing)
+    batch = int(np.shape(scenario.gait.n_phases)[0])
+    if len(devices) <= 1:
+        chunk = batch_chunk(chunk, batch)
+        fn = functools.partial(closed_loop_batch_jit, chunk=chunk)
+        if devices:
+            scenario = jax.device_put(scenario, devices[0])
+        return _run_timed(fn, scenario, config, timing)
+    share = -(-batch // len(devices))
+    pad = share * len(devices) - batch
+    if pad:  # repeat the last member: every device runs the same program on `share` rollouts
+        scenario = jax.tree_util.tree_map(lambda a: np.concatenate([a, np.repeat(a[-1:], pad, axis=0)]), scenario)
+    fn = _sharded_loop(tuple(devices), batch_chunk(chunk, share))
+    out = _run_timed(fn, scenario, config, timing)
+    if pad:
+        out = out._replace(**{f: jax.tree_util.tree_map(lambda a: a[:batch], getattr(out, f))
+                              for f in ("stats", "final", "initial", "log", "saved")})
+    return out
+
+
+def _check_devices(devices) -> list:
+    if devices is None:
+        return []
+    if isinstance(devices, str):
+        check_choice("devices", devices, ("local",))
+        return list(jax.local_devices())
+    try:
+        devices = list(devices)
+    except TypeError:
+        raise ValueError(f"devices must be None, 'local' or a sequence of jax devices, got {devices!r}") from None
+    if not devices or not all(isinstance(d, jax.Device) for d in devices):
+        raise ValueError(f"devices must be None, 'local' or a non-empty sequence of jax devices, got {devices!r}")
+    if len(set(devices)) != len(devices):
+        raise ValueError("devices: each device at most once")
+    return devices
+
+
+@functools.lru_cache(maxsize=8)
+def _sharded_loop(devices: tuple, chunk: int):
+    """The batched loop with its batch axis split over ``devices`` (one compiled program, cached per mesh)."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    mesh = Mesh(np.asarray(devices), ("rollout",))
+    spec = PartitionSpec("rollout")
+
+    def run(scenario, config):
+        # Each device runs the ordinary batched loop on its own rollouts: there is no communication.
+        body = jax.shard_map(functools.partial(closed_loop_batch, config=config, chunk=chunk), mesh=mesh,
+                             in_specs=spec, out_specs=spec, check_vma=False)
+        return body(scenario)
+
+    compiled = jax.jit(run, static_argnames=("config",))
+    sharding = NamedSharding(mesh, spec)
+
+    def call(scenario, config):
+        return compiled(jax.device_put(scenario, sharding), config=config)
+
+    _MESH_PROGRAMS.append(compiled)
+    return call
+
+
+_MESH_PROGRAMS: list = []
+
+
+def batch_programs() -> int:
+    """How many batched closed-loop programs have been compiled so far (one device and device meshes)."""
+    return closed_loop_batch_jit._cache_size() + sum(f._cache_size() for f in _MESH_PROGRAMS)
 
 
 # ---------------------------------------------------------------------------

@@ -31,7 +31,7 @@ import time
 import jax
 import numpy as np
 
-from jaxmpc._experiments import closed_loop_batch_jit, simulate_batch
+from jaxmpc._experiments import batch_programs, simulate_batch
 from jaxmpc._sweep_config import SweepConfig, load_sweep_config, sweep_config_to_toml
 from jaxmpc._sweep_draws import draw_disturbances, load_weights, loop_config, scenarios
 
@@ -172,10 +172,15 @@ def _columns(rollout, index: np.ndarray, draws: dict, config: SweepConfig) -> di
 
 
 def run_chunk(config: SweepConfig, chunk: int, loop, weights) -> dict[str, np.ndarray]:
-    """Run one chunk (padded to ``config.chunk`` rollouts: one program for all) and return its columns."""
+    """Run one chunk (padded to ``config.chunk`` rollouts: one program for all) and return its columns.
+
+    The chunk runs on every device of this process (``simulate_batch(..., devices="local")``):
+    one device on a CPU host, the mesh of all accelerators on a host that has several.
+    """
     index = chunk_indices(config, chunk)
     padded = np.concatenate([index, np.full(config.chunk - index.size, index[-1], np.int64)])
-    rollout = simulate_batch(scenarios(config, padded, weights), loop)
+    # Several local devices (accelerators): the chunk is split over them (a mesh of this process's devices).
+    rollout = simulate_batch(scenarios(config, padded, weights), loop, devices="local")
     keep = slice(0, index.size)
     rollout = jax.tree_util.tree_map(lambda a: np.asarray(a)[keep], rollout)
     return _columns(rollout, index, draw_disturbances(config, index), config)
@@ -211,8 +216,9 @@ def run_sweep(config: SweepConfig, out: str, *, resume: bool = False, process_id
     at the end.  Which process ran a chunk does not change its results.
 
     Returns:
-        ``{"rollouts", "chunks", "wall_s", "first_chunk_s", "compiles"}`` of this
-        process (``compiles``: new compilations of the batched loop, 1 at most).
+        ``{"rollouts", "chunks", "wall_s", "first_chunk_s", "compiles", "devices"}``
+        of this process (``compiles``: new compilations of the batched loop, 1
+        at most; ``devices``: its local devices, over which each chunk is split).
     """
     if process_id == 0:
         prepare_folder(config, out, resume=resume)
@@ -230,7 +236,7 @@ def run_sweep(config: SweepConfig, out: str, *, resume: bool = False, process_id
     survived = n_done = chunks = 0
     first_chunk_s = None
     start = time.perf_counter()
-    sizes_before = closed_loop_batch_jit._cache_size()
+    sizes_before = batch_programs()
     done = done_chunks(out)  # before this run; chunks other processes finish meanwhile hold claims
     for c in range(n_chunks):
         if c in done or not _claim(out, c):
@@ -250,11 +256,11 @@ def run_sweep(config: SweepConfig, out: str, *, resume: bool = False, process_id
         bar.n = _rollouts_done(config, out)
         bar.close()
     wall = time.perf_counter() - start
-    compiles = closed_loop_batch_jit._cache_size() - sizes_before
+    compiles = batch_programs() - sizes_before
     if num_processes > 1:
         _barrier("jaxmpc-sweep-done")
     return {"rollouts": n_done, "chunks": chunks, "wall_s": wall, "first_chunk_s": first_chunk_s or 0.0,
-            "compiles": compiles}
+            "compiles": compiles, "devices": jax.local_device_count()}
 
 
 def _barrier(name: str) -> None:

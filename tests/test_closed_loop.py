@@ -382,6 +382,9 @@ def test_command_schedule_interpolation():
         (lambda: simulate(standing_start("trot", 1.0)._replace(gait="canter"), CONFIG), "unknown gait"),
         (lambda: simulate_batch(standing_start("trot", 1.0), CONFIG), "batch"),
         (lambda: simulate(standing_start("trot", 1.0), CONFIG, timing="sometimes"), "timing"),
+        (lambda: simulate_batch(stack_scenarios([standing_start("trot", 1.0)]), CONFIG, devices="all"), "devices"),
+        (lambda: simulate_batch(stack_scenarios([standing_start("trot", 1.0)]), CONFIG, devices=[0, 1]), "devices"),
+        (lambda: simulate_batch(stack_scenarios([standing_start("trot", 1.0)]), CONFIG, devices=[]), "devices"),
     ],
 )
 def test_bad_inputs_raise(make, message):

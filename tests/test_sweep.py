@@ -186,6 +186,52 @@ def test_two_processes_and_a_killed_resume_give_the_same_results(chunked, tmp_pa
     _same(_sweep.load_sweep(chunked[0]), {k: v[:SMALL.samples] for k, v in resumed.items()})
 
 
+def test_distributed_detects_the_cluster_itself(chunked, tmp_path):
+    """``--distributed``: ``jax.distributed.initialize()`` finds coordinator, count and id in the environment.
+
+    Two local processes with the variables a SLURM job step sets (JAX's own
+    SLURM detection; the coordinator port follows from the job id).
+    """
+    import socket
+
+    path = tmp_path / "s.toml"
+    path.write_text(sweep_config_to_toml(SMALL))
+    out = tmp_path / "slurm"
+    with socket.socket() as sock:  # a free port in the range JAX derives from SLURM_JOB_ID
+        for port in range(61440 + os.getpid() % 4000, 65536):
+            try:
+                sock.bind(("127.0.0.1", port))
+                break
+            except OSError:
+                continue
+    job = {"SLURM_JOB_ID": str(port - 61440), "SLURM_STEP_NODELIST": "127.0.0.1", "SLURM_NTASKS": "2"}
+    procs = [subprocess.Popen([sys.executable, "-m", "jaxmpc", "sweep", str(path), "--out", str(out), "--distributed",
+                               "--no-progress", "--no-report"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True, env={**os.environ, **job, "SLURM_PROCID": str(i), "SLURM_LOCALID": str(i)})
+             for i in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [e[-2000:] for _, e in outs]
+    assert f"{SMALL.samples} of {SMALL.samples} rollouts" in outs[0][0], outs[0][0]
+    _same(_sweep.load_sweep(chunked[0]), _sweep.load_sweep(out))
+
+
+def test_chunks_split_over_a_device_mesh_give_the_same_results(chunked, tmp_path):
+    """A host with several accelerators splits each chunk over its device mesh.
+
+    Here two CPU devices are forced in one process, only to exercise the mesh
+    path (XLA_FLAGS; not how a CPU host is used: it runs one process per
+    core): the chunks of 4 become 2 per device, the short last one padded.
+    """
+    path = tmp_path / "s.toml"
+    path.write_text(sweep_config_to_toml(SMALL))
+    mesh = tmp_path / "mesh"
+    res = _cli("sweep", str(path), "--out", str(mesh), "--no-progress", "--no-report", timeout=300,
+               env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "on 2 devices" in res.stdout, res.stdout
+    _same(_sweep.load_sweep(chunked[0]), _sweep.load_sweep(mesh))
+
+
 def test_out_must_be_new_and_resume_must_match(chunked, tmp_path):
     with pytest.raises(ValueError, match="not an empty folder"):
         _sweep.prepare_folder(SMALL, chunked[0], resume=False)
