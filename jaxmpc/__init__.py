@@ -74,6 +74,21 @@ from jaxmpc._sweep import run_sweep as run_sweep
 from jaxmpc._sweep import load_sweep as load_sweep
 from jaxmpc._sweep_report import write_report as write_sweep_report
 
+# Tuning Q and R through the closed loop (docs/tuning.md)
+from jaxmpc._tuning_config import TuneConfig as TuneConfig
+from jaxmpc._tuning_config import load_tune_config as load_tune_config
+from jaxmpc._tuning_loss import LossSpec as LossSpec
+from jaxmpc._tuning_loss import TuneParams as TuneParams
+from jaxmpc._tuning_loss import batch_loss as tuning_loss
+from jaxmpc._tuning_loss import loss_config as tuning_loop_config
+from jaxmpc._tuning_loss import params_from_weights as params_from_weights
+from jaxmpc._tuning_loss import weights_from_params as weights_from_params
+from jaxmpc._tuning import tune as tune
+from jaxmpc._tuning import TuneResult as TuneResult
+from jaxmpc._tuning import load_tuning as load_tuning
+from jaxmpc._tuning import weights_to_toml as weights_to_toml
+from jaxmpc._sweep_draws import load_weights as load_weights
+
 # Truth simulator (eqs. 1–3) and control model (eqs. 4–10)
 from jaxmpc._simulator import TruthState as TruthState
 from jaxmpc._simulator import truth_state as truth_state
@@ -164,6 +179,19 @@ __all__ = [
     "run_sweep",
     "load_sweep",
     "write_sweep_report",
+    "TuneConfig",
+    "load_tune_config",
+    "LossSpec",
+    "TuneParams",
+    "tuning_loss",
+    "tuning_loop_config",
+    "params_from_weights",
+    "weights_from_params",
+    "tune",
+    "TuneResult",
+    "load_tuning",
+    "weights_to_toml",
+    "load_weights",
     "TruthState",
     "truth_state",
     "measure",

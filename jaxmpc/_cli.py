@@ -1,4 +1,4 @@
-"""Command-line interface: ``jaxmpc problem | solve | run | reproduce | sweep``.
+"""Command-line interface: ``jaxmpc problem | solve | run | reproduce | sweep | tune``.
 
 The entry point (not the library) switches JAX to float64 unless
 ``--float32`` is given, and keeps compiled programs in JAX's persistent
@@ -122,6 +122,9 @@ def _add_run(sub) -> None:
                    help="lever arms of the MPC model: eq. (9) as printed, or the midpoint arm of SPEC §3")
     p.add_argument("--angular-rate", choices=("euler", "body"), default="euler",
                    help="what the MPC's ω is measured as: Euler-angle rates (Θ̇ = ω, eqs. 7-8) or the body rate")
+    p.add_argument("--weights", default=None, metavar="FILE",
+                   help="cost weights file (.toml or .npz with Q (12), R (24); e.g. a tuning's weights.toml); "
+                        "default Table I")
     p.add_argument("--out", default="out", help="output folder")
     p.add_argument("--no-gif", action="store_true", help="skip the animation")
 
@@ -151,7 +154,13 @@ def _cmd_run(args) -> int:
     if not math.isfinite(args.duration) or args.duration <= 0:
         raise ValueError(f"--duration must be positive, got {args.duration}")
     pushes = [_parse_push(p) for p in args.push]
-    scenario = standing_start(gait, args.speed, yaw_rate=args.yaw_rate,
+    from jaxmpc._sweep_draws import load_weights
+
+    try:
+        weights = load_weights(args.weights)
+    except ValueError as err:
+        raise ValueError(f"--weights: {err}") from None
+    scenario = standing_start(gait, args.speed, yaw_rate=args.yaw_rate, weights=weights,
                               pushes=make_pushes([t for t, _ in pushes], [j for _, j in pushes]) if pushes else None)
     scenario = scenario._replace(model=dataclasses.replace(scenario.model, arm_lag=LEVER_ARMS[args.lever_arm]))
     config = LoopConfig(n_phases=gait.n_phases, divisions=4, duration=args.duration,
@@ -202,6 +211,26 @@ def _cmd_reproduce(args) -> int:
     return 0
 
 
+def _config_and_folder(args, what: str, name: str, load, override: str):
+    """``(out, config)`` of a ``CONFIG --out DIR`` or ``--resume DIR`` command, with ``--<override>`` applied."""
+    import dataclasses
+
+    if (args.config is None) == (args.resume is None):
+        raise ValueError(f"give a {what} CONFIG file with --out DIR, or --resume DIR")
+    if args.config is not None and args.out is None:
+        raise ValueError("--out is required with a CONFIG file")
+    out = args.out if args.resume is None else args.resume
+    config = load(args.config if args.config is not None else os.path.join(out, name))
+    value = getattr(args, override)
+    if value is not None:
+        if args.resume is not None:
+            raise ValueError(f"--{override} cannot change a run being resumed")
+        if value < 1:
+            raise ValueError(f"--{override} must be a positive integer, got {value}")
+        config = dataclasses.replace(config, **{override: value})
+    return out, config
+
+
 def _add_sweep(sub) -> None:
     p = sub.add_parser("sweep", help="Monte-Carlo disturbance sweep of closed-loop rollouts (docs/sweeps.md)",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -222,24 +251,12 @@ def _add_sweep(sub) -> None:
 
 
 def _cmd_sweep(args) -> int:
-    import dataclasses
     import time
 
     from jaxmpc._sweep import launch_local, load_sweep, prepare_folder, run_sweep
     from jaxmpc._sweep_config import load_sweep_config
 
-    if (args.config is None) == (args.resume is None):
-        raise ValueError("give a sweep CONFIG file with --out DIR, or --resume DIR")
-    if args.config is not None and args.out is None:
-        raise ValueError("--out is required with a CONFIG file")
-    out = args.out if args.resume is None else args.resume
-    config = load_sweep_config(args.config if args.config is not None else os.path.join(out, "sweep.toml"))
-    if args.samples is not None:
-        if args.resume is not None:
-            raise ValueError("--samples cannot change a sweep being resumed")
-        if args.samples < 1:
-            raise ValueError(f"--samples must be a positive integer, got {args.samples}")
-        config = dataclasses.replace(config, samples=args.samples)
+    out, config = _config_and_folder(args, "sweep", "sweep.toml", load_sweep_config, "samples")
     if args.processes < 1:
         raise ValueError(f"--processes must be a positive integer, got {args.processes}")
     multi = (args.coordinator, args.num_processes, args.process_id)
@@ -291,6 +308,33 @@ def _cmd_sweep(args) -> int:
     return 0
 
 
+def _add_tune(sub) -> None:
+    p = sub.add_parser("tune", help="tune the MPC's Q and R by gradient descent through the closed loop "
+                                    "(docs/tuning.md)", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("config", nargs="?", default=None, help="tuning TOML file (not with --resume)")
+    p.add_argument("--out", default=None, help="new or empty output folder")
+    p.add_argument("--resume", default=None, metavar="DIR", help="continue the tuning run in DIR from its checkpoint")
+    p.add_argument("--steps", type=int, default=None, help="override the config's number of steps")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _cmd_tune(args) -> int:
+    from jaxmpc._tuning import tune
+    from jaxmpc._tuning_config import load_tune_config
+
+    out, config = _config_and_folder(args, "tuning", "tune.toml", load_tune_config, "steps")
+    print(f"jaxmpc tune: {config.steps} steps, {config.train.samples} training and {config.validation.samples} "
+          f"validation rollouts (the first step compiles) ...", flush=True)
+    result = tune(config, out, resume=args.resume is not None, progress=not args.no_progress)
+    h = result.history
+    print(f"jaxmpc tune: training loss {h['train_loss'][0]:.4g} → {h['train_loss'][-1]:.4g}; validation "
+          f"{h['validation_loss'][0]:.4g} → {h['validation_loss'][result.best_step]:.4g} (step {result.best_step}), "
+          f"survived {h['validation_survived'][0]:.0%} → {h['validation_survived'][result.best_step]:.0%}; "
+          f"{result.wall_s:.1f} s this run")
+    print(f"wrote {os.path.join(out, 'weights.toml')} and {os.path.join(out, 'report.md')}")
+    return 0
+
+
 def compilation_cache_dir() -> str | None:
     """Where the command keeps compiled programs (``None``: ``JAXMPC_CACHE_DIR=off``)."""
     value = os.environ.get("JAXMPC_CACHE_DIR", "")
@@ -325,6 +369,7 @@ def main(argv: list[str] | None = None) -> int:
     _add_run(sub)
     _add_reproduce(sub)
     _add_sweep(sub)
+    _add_tune(sub)
     args = parser.parse_args(argv)
     import jax
 
@@ -332,7 +377,8 @@ def main(argv: list[str] | None = None) -> int:
     _use_compilation_cache(jax)
     try:
         return {"problem": _cmd_problem, "solve": _cmd_solve, "run": _cmd_run,
-                "reproduce": _cmd_reproduce, "sweep": _cmd_sweep}[args.command](args)
+                "reproduce": _cmd_reproduce, "sweep": _cmd_sweep,
+                "tune": _cmd_tune}[args.command](args)
     except ValueError as err:
         print(f"jaxmpc {args.command}: error: {err}", file=sys.stderr)
         return 2

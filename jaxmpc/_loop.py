@@ -417,7 +417,8 @@ def closed_loop(scenario: Scenario, config: LoopConfig) -> Rollout:
         c, record = _phase_step(c, scenario, config)
         return c, _outputs(record, config)
 
-    carry, (log, saved) = lax.scan(body, carry, None, length=config.n_iterations)
+    carry, (log, saved) = lax.scan(jax.checkpoint(body) if config.checkpoint else body, carry, None,
+                                   length=config.n_iterations)
     return Rollout(stats=carry.stats, final=carry.state, initial=_initial_truth(scenario), log=log, saved=saved)
 
 
@@ -478,7 +479,8 @@ def closed_loop_batch(scenario: Scenario, config: LoopConfig, chunk: int) -> Rol
         c, record = jax.vmap(lambda cc, sc, pp, so: _after_solve(cc, sc, config, pp, so))(c, scenario, pre, solved)
         return c, jax.vmap(lambda r: _outputs(r, config))(record)
 
-    carry, (log, saved) = lax.scan(body, carry, None, length=config.n_iterations)
+    carry, (log, saved) = lax.scan(jax.checkpoint(body) if config.checkpoint else body, carry, None,
+                                   length=config.n_iterations)
     # The scan stacks phases first; a Rollout batch has the rollout axis first.
     log, saved = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), (log, saved))
     return Rollout(stats=carry.stats, final=carry.state, initial=jax.vmap(_initial_truth)(scenario), log=log,

@@ -79,6 +79,10 @@ class LoopConfig:
             Euler-angle rates ``Θ̇``, consistent with the model's ``Θ̇ = ω``
             of eqs. 7–8) or ``"body"`` (the body rate, SPEC §3's original wording);
             see :func:`~jaxmpc.measure`.
+        checkpoint: recompute each phase in the backward pass instead of
+            storing its intermediates (``jax.checkpoint`` of the phase): the
+            memory of a gradient then grows with the number of phases by one
+            carry each, not by every solve's and sub-step's residuals.
     """
 
     n_phases: int = 2
@@ -95,6 +99,7 @@ class LoopConfig:
     save_fn: Callable | None = None
     settle_time: float = 1.0
     angular_rate: str = "euler"
+    checkpoint: bool = False
 
     def __post_init__(self):
         for name in ("n_phases", "divisions"):
@@ -118,6 +123,7 @@ class LoopConfig:
                               ("on_failure", FAILURE_MODES)):
             check_choice(f"LoopConfig.{name}", getattr(self, name), choices)
         check_type("LoopConfig.solver", self.solver, SolverOptions)
+        check_type("LoopConfig.checkpoint", self.checkpoint, bool)
         if self.save_fn is not None and not callable(self.save_fn):
             raise ValueError("LoopConfig.save_fn must be callable or None")
 

@@ -25,13 +25,13 @@ import json
 import os
 import re
 import subprocess
-import tempfile
 import time
 
 import jax
 import numpy as np
 
 from jaxmpc._experiments import batch_programs, simulate_batch
+from jaxmpc._files import atomic_write, check_run_folder, package_version, source_commit
 from jaxmpc._sweep_config import SweepConfig, load_sweep_config, sweep_config_to_toml
 from jaxmpc._sweep_draws import draw_disturbances, load_weights, loop_config, scenarios
 
@@ -66,58 +66,19 @@ def _n_chunks(config: SweepConfig) -> int:
     return -(-config.samples // config.chunk)
 
 
-def _commit() -> str:
-    here = os.path.dirname(os.path.abspath(__file__))
-    try:
-        out = subprocess.run(["git", "-C", here, "describe", "--always", "--dirty"], capture_output=True, text=True,
-                             timeout=10)
-        return out.stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
 def sweep_meta(config: SweepConfig) -> dict:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        v = version("jaxmpc")
-    except PackageNotFoundError:
-        v = "unknown"
-    return {"format": FORMAT, "jaxmpc_version": v, "commit": _commit(), "jax_version": jax.__version__,
-            "samples": config.samples, "chunk": config.chunk, "n_chunks": _n_chunks(config), "seed": config.seed,
-            "created": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "columns": RESULT_COLUMNS}
-
-
-def _atomic_write(path: str, write) -> None:
-    folder = os.path.dirname(path)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.splitext(path)[1])
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    return {"format": FORMAT, "jaxmpc_version": package_version(), "commit": source_commit(),
+            "jax_version": jax.__version__, "samples": config.samples, "chunk": config.chunk,
+            "n_chunks": _n_chunks(config), "seed": config.seed, "created": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+            "columns": RESULT_COLUMNS}
 
 
 def prepare_folder(config: SweepConfig, out: str, *, resume: bool) -> None:
     """Create ``out`` for a new sweep (refusing one that holds another), or check it for a resume."""
-    toml_path = os.path.join(out, "sweep.toml")
-    if resume:
-        if not os.path.isfile(toml_path):
-            raise ValueError(f"--resume {out}: not a sweep folder (no sweep.toml)")
-        if load_sweep_config(toml_path) != config:
-            raise ValueError(f"--resume {out}: its sweep.toml differs from the configuration given")
-    else:
-        if os.path.exists(out) and (not os.path.isdir(out) or os.listdir(out)):
-            raise ValueError(f"--out {out}: exists and is not an empty folder (use --resume {out} to continue it)")
-        os.makedirs(out, exist_ok=True)
-        _atomic_write(toml_path, lambda fh: fh.write(sweep_config_to_toml(config).encode()))
-        _atomic_write(os.path.join(out, "meta.json"),
-                      lambda fh: fh.write(json.dumps(sweep_meta(config), indent=2).encode()))
+    if check_run_folder(out, config, "sweep.toml", load_sweep_config, resume=resume):
+        atomic_write(os.path.join(out, "sweep.toml"), lambda fh: fh.write(sweep_config_to_toml(config).encode()))
+        atomic_write(os.path.join(out, "meta.json"),
+                     lambda fh: fh.write(json.dumps(sweep_meta(config), indent=2).encode()))
     os.makedirs(os.path.join(out, "chunks"), exist_ok=True)
     chunks = os.path.join(out, "chunks")
     for stale in glob.glob(os.path.join(chunks, ".tmp-*")) + glob.glob(os.path.join(chunks, ".claim-*")):
@@ -188,7 +149,7 @@ def run_chunk(config: SweepConfig, chunk: int, loop, weights) -> dict[str, np.nd
 
 def _write_chunk(out: str, chunk: int, cols: dict) -> None:
     path = os.path.join(out, "chunks", f"chunk_{chunk:06d}.npz")
-    _atomic_write(path, lambda fh: np.savez(fh, **cols))
+    atomic_write(path, lambda fh: np.savez(fh, **cols))
 
 
 def _claim(out: str, chunk: int) -> bool:

@@ -32,11 +32,11 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import tomllib
 from typing import Any
 
 import numpy as np
 
+from jaxmpc._files import read_toml
 from jaxmpc._gaits import GAITS
 from jaxmpc._validation import check_choice, check_int
 
@@ -356,13 +356,7 @@ def sweep_config_from_dict(data: dict[str, Any], *, base_dir: str | None = None)
 def load_sweep_config(path: str | os.PathLike) -> SweepConfig:
     """Read a sweep TOML file (relative ``weights`` paths are relative to the file)."""
     path = os.fspath(path)
-    try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
-    except OSError as err:
-        raise ValueError(f"cannot read sweep config {path!r}: {err.strerror or err}") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"sweep config {path!r} is not valid TOML: {err}") from None
+    data = read_toml(path, "sweep config")
     return sweep_config_from_dict(data, base_dir=os.path.dirname(os.path.abspath(path)))
 
 

@@ -19,13 +19,13 @@ from jaxmpc._sweep import load_sweep
 from jaxmpc._sweep_analysis import CARDINAL, WINDOW, angle_distance, impulse_95, region, survival, wilson
 from jaxmpc._sweep_config import load_sweep_config
 
-__all__ = ["write_report"]
+__all__ = ["figure", "write_report"]
 
 _DPI = 100
 _MISMATCH_BINS = 8
 
 
-def _figure(**kwargs):
+def figure(**kwargs):
     # matplotlib on first use: ``import jaxmpc`` stays light.
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -43,7 +43,7 @@ def _varies(results: dict, key: str) -> bool:
 def plot_region(results: dict, path: str) -> str:
     """Survival against push direction (angle) and impulse (radius): the recovery region."""
     reg = region(results)
-    fig = _figure(figsize=(5.5, 5))
+    fig = figure(figsize=(5.5, 5))
     ax = fig.add_subplot(projection="polar")
     width = 2 * np.pi / reg.sector_centres.size
     theta_edges = np.deg2rad(reg.sector_centres) - width / 2
@@ -60,7 +60,7 @@ def plot_region(results: dict, path: str) -> str:
 
 def plot_curves(results: dict, path: str) -> str:
     """Survival against impulse towards each cardinal direction, with Wilson 95 % bands."""
-    fig = _figure(figsize=(7, 4))
+    fig = figure(figsize=(7, 4))
     ax = fig.add_subplot()
     for name, angle in CARDINAL.items():
         near = angle_distance(results["push.direction"], angle) <= WINDOW
@@ -88,7 +88,7 @@ def plot_curves(results: dict, path: str) -> str:
 
 def plot_histograms(results: dict, path: str) -> str:
     """Time to recover, peak roll and pitch, and solver iterations across the sweep."""
-    fig = _figure(figsize=(10, 3.2))
+    fig = figure(figsize=(10, 3.2))
     axes = fig.subplots(1, 4)
     rec = results["recover_time"]
     finite = rec[np.isfinite(rec)]
@@ -112,7 +112,7 @@ def plot_mismatch(results: dict, path: str) -> str:
     ie = np.linspace(i.min(), i.max() + 1e-12, _MISMATCH_BINS + 1)
     n, _, _ = np.histogram2d(m, i, bins=(me, ie))
     k, _, _ = np.histogram2d(m, i, bins=(me, ie), weights=s)
-    fig = _figure(figsize=(5, 4))
+    fig = figure(figsize=(5, 4))
     ax = fig.add_subplot()
     with np.errstate(invalid="ignore"):
         mesh = ax.pcolormesh(me, ie, (k / n).T, cmap="RdYlGn", vmin=0.0, vmax=1.0)

@@ -1,0 +1,80 @@
+"""Output files: atomic writes and the provenance (package version, source commit) a result carries."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import tempfile
+
+__all__ = ["atomic_write", "check_run_folder", "package_version", "read_toml", "source_commit"]
+
+
+def atomic_write(path: str, write) -> None:
+    """Write ``path`` through ``write(binary file)`` to a temporary name in its folder, then rename it.
+
+    A kill leaves either the old file or the new one, never half of one.
+    """
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.splitext(path)[1])
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def source_commit() -> str:
+    """``git describe --always --dirty`` of the package's source tree (``"unknown"`` outside a checkout)."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        out = subprocess.run(["git", "-C", here, "describe", "--always", "--dirty"], capture_output=True, text=True,
+                             timeout=10)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def package_version() -> str:
+    """The installed jaxmpc version (``"unknown"`` when not installed)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("jaxmpc")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def read_toml(path: str, what: str) -> dict:
+    """Parse the TOML file ``path``; a ``ValueError`` naming it (as ``what``) if it cannot be read or parsed."""
+    import tomllib
+
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except OSError as err:
+        raise ValueError(f"cannot read {what} {path!r}: {err.strerror or err}") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{what} {path!r} is not valid TOML: {err}") from None
+
+
+def check_run_folder(out: str, config, name: str, load, *, resume: bool) -> bool:
+    """A run's output folder: for a resume, ``out/name`` must hold ``config``; else ``out`` must be new or empty.
+
+    Returns ``True`` when ``out`` is new (the caller creates it and writes ``name``).
+    """
+    path = os.path.join(out, name)
+    if resume:
+        if not os.path.isfile(path):
+            raise ValueError(f"--resume {out}: not a run folder of this kind (no {name})")
+        if load(path) != config:
+            raise ValueError(f"--resume {out}: its {name} differs from the configuration given")
+        return False
+    if os.path.exists(out) and (not os.path.isdir(out) or os.listdir(out)):
+        raise ValueError(f"--out {out}: exists and is not an empty folder (use --resume {out} to continue it)")
+    os.makedirs(out, exist_ok=True)
+    return True

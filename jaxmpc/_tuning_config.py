@@ -1,0 +1,214 @@
+"""A tuning run, declared: :class:`TuneConfig` and its TOML form (docs/tuning.md).
+
+::
+
+    [tune]
+    gait = "trot"
+    speed = 1.0
+    start = "ones"            # "table1", "ones" or a weights file
+    steps = 40
+    learning_rate = 0.1       # of the log-weights
+    optimizer = "adam"
+
+    [loss]
+    tracking = 1.0
+    roll = 1.0
+
+    [train]                   # a sweep's disturbances (docs/sweeps.md), fixed seed
+    duration = 2.0
+    samples = 8
+    seed = 1
+    [train.push]
+    impulse = { uniform = [0.0, 30.0] }
+    direction = { uniform = [0.0, 360.0] }
+    time = { uniform = [0.5, 1.0] }
+
+    [validation]              # held out: another seed
+    duration = 10.0
+    samples = 16
+    seed = 2
+
+Unknown keys and impossible values are refused with a ``ValueError`` naming
+the key, before anything is compiled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import re
+from typing import Any
+
+from jaxmpc._files import read_toml
+from jaxmpc._gaits import GAITS
+from jaxmpc._sweep_config import SweepConfig, sweep_config_from_dict, sweep_config_to_toml
+from jaxmpc._tuning_loss import LossSpec
+from jaxmpc._validation import check_choice, check_int
+
+__all__ = ["OPTIMIZERS", "STARTS", "TuneConfig", "load_tune_config", "tune_config_from_dict", "tune_config_to_toml"]
+
+#: optax optimisers the tuner offers.
+OPTIMIZERS = ("adam", "sgd", "adamw")
+#: Named start weights (anything else is a weights file path).
+STARTS = ("table1", "ones")
+_SET_KEYS = ("duration", "samples", "seed", "push", "mismatch", "noise")
+
+
+def _default_train() -> SweepConfig:
+    return SweepConfig(duration=2.0, samples=8, seed=1, chunk=8)
+
+
+def _default_validation() -> SweepConfig:
+    return SweepConfig(duration=5.0, samples=8, seed=2, chunk=8)
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneConfig:
+    """A tuning run (frozen, hashable): the same as a tuning TOML file (:func:`load_tune_config`).
+
+    Attributes:
+        gait, speed, yaw_rate: what the robot is asked to do (shared by both sets).
+        start: ``"table1"`` (the paper's weights), ``"ones"`` (every Q and R
+            entry 1.0) or the path of a weights file (``.toml``/``.npz``).
+            Zero entries stay zero.
+        tie_feet: one set of six R entries for the four feet.
+        steps: optimiser steps.  learning_rate: of the log-weights (> 0).
+        optimizer: one of :data:`OPTIMIZERS` (optax).
+        tolerance: the solver's three tolerances during tuning.
+        validate_every: evaluate the validation set every this many steps
+            (and at the first and last).
+        loss: :class:`~jaxmpc.LossSpec`.
+        train, validation: :class:`~jaxmpc.SweepConfig` disturbance sets (their
+            gait and command are this config's; one batch each).
+    """
+
+    gait: str = "trot"
+    speed: float = 1.0
+    yaw_rate: float = 0.0
+    start: str = "table1"
+    tie_feet: bool = False
+    steps: int = 40
+    learning_rate: float = 0.1
+    optimizer: str = "adam"
+    tolerance: float = 1e-6
+    validate_every: int = 1
+    loss: LossSpec = LossSpec()
+    train: SweepConfig = dataclasses.field(default_factory=_default_train)
+    validation: SweepConfig = dataclasses.field(default_factory=_default_validation)
+
+    def __post_init__(self):
+        check_choice("tune.gait", self.gait, tuple(GAITS))
+        _finite("tune.speed", self.speed, -5.0, 5.0)
+        _finite("tune.yaw_rate", self.yaw_rate, -3.0, 3.0)
+        if not isinstance(self.start, str) or not self.start:
+            raise ValueError(f"tune.start must be one of {STARTS} or a weights file path, got {self.start!r}")
+        if not isinstance(self.tie_feet, bool):
+            raise ValueError(f"tune.tie_feet must be true or false, got {self.tie_feet!r}")
+        check_int("tune.steps", self.steps, low=1, high=100_000)
+        lr = _finite("tune.learning_rate", self.learning_rate, 0.0, 100.0)
+        if lr <= 0:
+            raise ValueError(f"tune.learning_rate must be > 0, got {self.learning_rate!r}")
+        check_choice("tune.optimizer", self.optimizer, OPTIMIZERS)
+        tol = _finite("tune.tolerance", self.tolerance, 0.0, 1e-2)
+        if tol <= 0:
+            raise ValueError(f"tune.tolerance must be > 0, got {self.tolerance!r}")
+        check_int("tune.validate_every", self.validate_every, low=1, high=100_000)
+        if not isinstance(self.loss, LossSpec):
+            raise ValueError(f"tune.loss must be a jaxmpc LossSpec, got {type(self.loss).__name__}")
+        for name in ("train", "validation"):
+            s = getattr(self, name)
+            if not isinstance(s, SweepConfig):
+                raise ValueError(f"{name} must be a jaxmpc SweepConfig, got {type(s).__name__}")
+            if (s.gait, s.speed, s.yaw_rate) != (self.gait, self.speed, self.yaw_rate):
+                s = dataclasses.replace(s, gait=self.gait, speed=self.speed, yaw_rate=self.yaw_rate)
+                object.__setattr__(self, name, s)
+            if s.chunk != s.samples:  # one batch: one compiled gradient for every step
+                object.__setattr__(self, name, dataclasses.replace(s, chunk=s.samples))
+            if s.samples > 4096:
+                raise ValueError(f"{name}.samples must be ≤ 4096 (one batch per step), got {s.samples}")
+
+
+def _finite(key, value, low, high) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{key} must be a number, got {value!r}")
+    v = float(value)
+    if not math.isfinite(v) or not low <= v <= high:
+        raise ValueError(f"{key} must be in [{low}, {high}], got {value!r}")
+    return v
+
+
+_TUNE_KEYS = ("gait", "speed", "yaw_rate", "start", "tie_feet", "steps", "learning_rate", "optimizer", "tolerance",
+              "validate_every")
+
+
+def _set_from_dict(name: str, table: Any, tune: dict, base_dir: str | None) -> SweepConfig:
+    if not isinstance(table, dict):
+        raise ValueError(f"[{name}] must be a table")
+    bad = sorted(set(table) - set(_SET_KEYS))
+    if bad:
+        raise ValueError(f"unknown key {name}.{bad[0]}; allowed in [{name}]: {', '.join(_SET_KEYS)}")
+    sweep = {k: table[k] for k in ("duration", "samples", "seed") if k in table}
+    sweep.update({k: tune[k] for k in ("gait", "speed", "yaw_rate") if k in tune})
+    if "samples" in sweep and isinstance(sweep["samples"], int) and not isinstance(sweep["samples"], bool):
+        sweep["chunk"] = max(1, min(sweep["samples"], 65536))
+    data = {"sweep": sweep, **{k: table[k] for k in ("push", "mismatch", "noise") if k in table}}
+    try:
+        return sweep_config_from_dict(data, base_dir=base_dir)
+    except ValueError as err:
+        # The sweep's messages name its own sections: name this set's instead.
+        msg = re.sub(r"\[(push|mismatch|noise)\]", rf"[{name}.\1]", str(err))
+        msg = re.sub(r"(?<![\w.\[])(push|mismatch|noise)\.", rf"{name}.\1.", msg)
+        msg = re.sub(r"(?<![\w.\[])sweep\.", f"{name}.", msg).replace("[sweep]", f"[{name}]")
+        raise ValueError(msg) from None
+
+
+def tune_config_from_dict(data: dict[str, Any], *, base_dir: str | None = None) -> TuneConfig:
+    """A :class:`TuneConfig` from the parsed TOML tables; unknown keys are refused."""
+    sections = ("tune", "loss", "train", "validation")
+    unknown = sorted(set(data) - set(sections))
+    if unknown:
+        raise ValueError(f"unknown section [{unknown[0]}]; allowed: {', '.join('[' + s + ']' for s in sections)}")
+    tune = data.get("tune", {})
+    loss = data.get("loss", {})
+    loss_keys = [f.name for f in dataclasses.fields(LossSpec)]
+    for name, table, keys in (("tune", tune, _TUNE_KEYS), ("loss", loss, loss_keys)):
+        if not isinstance(table, dict):
+            raise ValueError(f"[{name}] must be a table")
+        bad = sorted(set(table) - set(keys))
+        if bad:
+            raise ValueError(f"unknown key {name}.{bad[0]}; allowed in [{name}]: {', '.join(keys)}")
+    kw = dict(tune)
+    probe = TuneConfig(**{k: v for k, v in kw.items() if k in ("gait", "speed", "yaw_rate")})  # their errors first
+    del probe
+    start = kw.get("start")
+    if isinstance(start, str) and start not in STARTS and base_dir is not None and not os.path.isabs(start):
+        kw["start"] = os.path.normpath(os.path.join(base_dir, start))
+    sets = {name: _set_from_dict(name, data.get(name, {}), tune, base_dir) for name in ("train", "validation")
+            if name in data}
+    return TuneConfig(loss=LossSpec(**loss), **sets, **kw)
+
+
+def load_tune_config(path: str | os.PathLike) -> TuneConfig:
+    """Read a tuning TOML file (a relative ``start`` path is relative to the file)."""
+    path = os.fspath(path)
+    data = read_toml(path, "tuning config")
+    return tune_config_from_dict(data, base_dir=os.path.dirname(os.path.abspath(path)))
+
+
+def tune_config_to_toml(c: TuneConfig) -> str:
+    """The TOML text of ``c`` (read back by :func:`load_tune_config` to an equal config)."""
+    q = lambda s: '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'  # noqa: E731
+    lines = ["[tune]", f"gait = {q(c.gait)}", f"speed = {float(c.speed)!r}", f"yaw_rate = {float(c.yaw_rate)!r}",
+             f"start = {q(c.start)}", f"tie_feet = {'true' if c.tie_feet else 'false'}", f"steps = {c.steps}",
+             f"learning_rate = {float(c.learning_rate)!r}", f"optimizer = {q(c.optimizer)}",
+             f"tolerance = {float(c.tolerance)!r}", f"validate_every = {c.validate_every}", "", "[loss]"]
+    lines += [f"{f.name} = {float(getattr(c.loss, f.name))!r}" for f in dataclasses.fields(LossSpec)]
+    for name in ("train", "validation"):
+        s = getattr(c, name)
+        lines += ["", f"[{name}]", f"duration = {float(s.duration)!r}", f"samples = {s.samples}", f"seed = {s.seed}"]
+        text = sweep_config_to_toml(s)
+        for section in ("push", "mismatch", "noise"):
+            block = text.split(f"[{section}]\n", 1)[1].split("\n\n", 1)[0].strip()
+            lines += ["", f"[{name}.{section}]", block]
+    return "\n".join(lines) + "\n"
