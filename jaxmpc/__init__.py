@@ -85,6 +85,8 @@ from jaxmpc._tuning_loss import params_from_weights as params_from_weights
 from jaxmpc._tuning_loss import weights_from_params as weights_from_params
 from jaxmpc._tuning import tune as tune
 from jaxmpc._tuning import TuneResult as TuneResult
+from jaxmpc._tuning import tuning_set as tuning_set
+from jaxmpc._tuning import TuningSet as TuningSet
 from jaxmpc._tuning import load_tuning as load_tuning
 from jaxmpc._tuning import weights_to_toml as weights_to_toml
 from jaxmpc._sweep_draws import load_weights as load_weights
@@ -189,6 +191,8 @@ __all__ = [
     "weights_from_params",
     "tune",
     "TuneResult",
+    "tuning_set",
+    "TuningSet",
     "load_tuning",
     "weights_to_toml",
     "load_weights",

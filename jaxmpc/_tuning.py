@@ -23,6 +23,7 @@ import functools
 import json
 import os
 import time
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -32,10 +33,11 @@ from jaxmpc._params import Weights
 from jaxmpc._files import atomic_write, check_run_folder, package_version, source_commit
 from jaxmpc._sweep_draws import load_weights, loop_config, scenarios
 from jaxmpc._tuning_config import TuneConfig, load_tune_config, tune_config_to_toml
+from jaxmpc._validation import check_choice
 from jaxmpc._tuning_loss import (LossSpec, TuneParams, batch_loss, loss_config, params_from_weights,
                                  weights_from_params)
 
-__all__ = ["FORMAT", "TuneResult", "load_tuning", "start_weights", "tune", "weights_to_toml"]
+__all__ = ["FORMAT", "TuneResult", "TuningSet", "load_tuning", "start_weights", "tune", "tuning_set", "weights_to_toml"]
 
 FORMAT = "jaxmpc-tune-1"
 # Per row k (the weights after k steps): scalars, then the parameters themselves.
@@ -93,6 +95,29 @@ def _solver_loop(sweep, tolerance: float):
     solver = dataclasses.replace(loop.solver, tol_violation=tolerance, tol_stationarity=tolerance,
                                  tol_complementarity=tolerance)
     return dataclasses.replace(loop, solver=solver, checkpoint=True)
+
+
+class TuningSet(NamedTuple):
+    """One set of a tuning run, ready for :func:`~jaxmpc.tuning_loss` (see :func:`tuning_set`)."""
+
+    params: TuneParams  # the start's log-weights
+    free: TuneParams  # which entries are tuned
+    scenario: object  # the batch of scenarios (a Scenario with a leading batch axis)
+    config: object  # the resolved LoopConfig of the loss
+    spec: LossSpec
+
+
+def tuning_set(config: TuneConfig, which: str = "train") -> TuningSet:
+    """The start parameters, the batch and the loop of ``config``'s ``"train"`` or ``"validation"`` set.
+
+    ``tuning_loss(*tuning_set(config))`` is the loss the tuner takes at its start.
+    """
+    check_choice("which", which, ("train", "validation"))
+    start = start_weights(config)
+    params, free = params_from_weights(start, tie_feet=config.tie_feet)
+    sweep = getattr(config, which)
+    return TuningSet(params=params, free=free, scenario=scenarios(sweep, np.arange(sweep.samples), start),
+                     config=_solver_loop(sweep, config.tolerance), spec=config.loss)
 
 
 @functools.partial(jax.jit, static_argnames=("config", "spec"))
@@ -156,16 +181,13 @@ def tune(config: TuneConfig, out: str | os.PathLike | None = None, *, resume: bo
     if not isinstance(config, TuneConfig):
         raise ValueError(f"config must be a jaxmpc TuneConfig, got {type(config).__name__}")
     start = start_weights(config)
-    params, free = params_from_weights(start, tie_feet=config.tie_feet)
     out = None if out is None else os.fspath(out)
     if out is not None:
         _prepare(config, out, resume)
     elif resume:
         raise ValueError("resume needs the folder of the run (out)")
-    train_loop = _solver_loop(config.train, config.tolerance)
-    val_loop = _solver_loop(config.validation, config.tolerance)
-    train = scenarios(config.train, np.arange(config.train.samples), start)
-    val = scenarios(config.validation, np.arange(config.validation.samples), start)
+    params, free, train, train_loop, _ = tuning_set(config, "train")
+    _, _, val, val_loop, _ = tuning_set(config, "validation")
     optimizer = _optimizer(config)
     opt_state = optimizer.init(params)
     history = {k: [] for k in _HISTORY}

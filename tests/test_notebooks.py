@@ -25,7 +25,7 @@ NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("*.ipynb"))
 # Small sizes for the test run. The duration does not change the compiled
 # programs, and compiling them takes most of the time. 16 push-sweep samples are
 # one chunk of 16: the push sweep compiles two programs (chunks of 16 and of 3).
-SMALL = {"JAXMPC_NB_DURATION": "1.0", "JAXMPC_NB_SAMPLES": "16"}
+SMALL = {"JAXMPC_NB_DURATION": "1.0", "JAXMPC_NB_SAMPLES": "16", "JAXMPC_NB_STEPS": "3", "JAXMPC_NB_TUNE_SAMPLES": "4"}
 # Without XLA's CPU backend (LLVM) optimisation the batched loop compiles in
 # about a third less time (26 s instead of 39 s on 2 loaded cores). The test
 # kernel only has to run the notebook, not run it fast.
@@ -78,6 +78,17 @@ print(%r + _json.dumps({
                  "columns": {c: _mismatch_results[c].tolist()
                              for c in ("index", "push_applied_time", "mismatch.mass", "mismatch.inertia")}},
     "out_files": sorted(p.name for p in OUT.iterdir() if p.is_file())}))
+""" % _PROBE_TAG,
+    "03_tuning.ipynb": """
+import json as _json
+
+print(%r + _json.dumps({
+    "steps": STEPS, "samples": SAMPLES, "poor_fallen": bool(poor.stats.fallen),
+    "poor_fall_time": float(poor.stats.fall_time), "table1_fallen": bool(table1.stats.fallen),
+    "grad": grad_q4, "fd": fd_q4, "train_loss": result.history["train_loss"].tolist(),
+    "validation_loss": result.history["validation_loss"].tolist(), "best_step": result.best_step,
+    "files": sorted(p.name for p in RUN.iterdir()),
+    "tuned_positive": bool(np.all(tuned_weights.Q > 0) and np.all(tuned_weights.R > 0))}))
 """ % _PROBE_TAG,
 }
 
@@ -279,4 +290,22 @@ def _check_push_sweep(n):
     assert n["out_files"] == ["push_sweep_survival.png", "trot_push.toml"]
 
 
-_CHECKS = {"01_quickstart.ipynb": _check_quickstart, "02_push_sweep.ipynb": _check_push_sweep}
+# The tuning notebook at JAXMPC_NB_STEPS=3, JAXMPC_NB_TUNE_SAMPLES=4 (solver tolerance 1e-9).
+TUNING_GRAD_RTOL = 1e-3  # the issue's bound for the closed-loop gradient; tests/test_tuning.py checks 3e-5
+
+
+def _check_tuning(n):
+    assert n["steps"] == int(SMALL["JAXMPC_NB_STEPS"]) and n["samples"] == int(SMALL["JAXMPC_NB_TUNE_SAMPLES"])
+    assert n["poor_fallen"] and 0 < n["poor_fall_time"] < 4.0 and not n["table1_fallen"]
+    assert abs(n["grad"] - n["fd"]) <= TUNING_GRAD_RTOL * abs(n["fd"]), (n["grad"], n["fd"])
+    loss = n["train_loss"]
+    assert len(loss) == n["steps"] + 1 and len(n["validation_loss"]) == n["steps"] + 1
+    assert loss[-1] < loss[0]
+    assert n["validation_loss"][n["best_step"]] == min(n["validation_loss"])
+    for name in ("weights.toml", "report.md", "loss.png", "weights.png", "checkpoint.npz", "summary.json"):
+        assert name in n["files"], name
+    assert n["tuned_positive"]
+
+
+_CHECKS = {"01_quickstart.ipynb": _check_quickstart, "02_push_sweep.ipynb": _check_push_sweep,
+           "03_tuning.ipynb": _check_tuning}
