@@ -9,7 +9,7 @@
   of new function objects), then their run times (compiled first,
   `block_until_ready`, 7 repeats: median and min–max), and the memory of the
   gradient program (XLA's `memory_analysis()`: temporaries + arguments +
-  outputs) for 1, 2 and 4 s rollouts with and without the per-phase checkpoint.
+  outputs) for 1 and 4 s rollouts with and without the per-phase checkpoint.
 * **poor start** — `benchmarks/tuning/poor_start.toml`: every Q and R entry
   1.0 (the unpushed 10 s trot falls: shown), tuned by `jaxmpc.tune`; the
   held-out validation set trots 10 s through pushes. Its folder (report,
@@ -95,7 +95,7 @@ def part_cost() -> list[str]:
               "Memory of the gradient program against rollout length (XLA `memory_analysis()` of the compiled "
               "program: temporaries, arguments and outputs, MiB):", "",
               "| rollout (s) | phases | per-phase checkpoint | memory (MiB) |", "| --- | --- | --- | --- |"]
-    for duration in (1.0, 2.0, 4.0):
+    for duration in (1.0, 4.0):
         for checkpoint in (False, True):
             p, f, s, lp, sp = _setup(duration, checkpoint)
             m = _fresh(True).lower(p, f, s, config=lp, spec=sp).compile().memory_analysis()
