@@ -10,6 +10,11 @@
   `block_until_ready`, 7 repeats: median and min–max), and the memory of the
   gradient program (XLA's `memory_analysis()`: temporaries + arguments +
   outputs) for 1 and 4 s rollouts with and without the per-phase checkpoint.
+* **push recovery** — `benchmarks/tuning/push_recovery.toml` from Table I;
+  then 1,000 held-out rollouts with 20 N s pushes
+  (`benchmarks/tuning/push_recovery_heldout.toml`) with Table I and with the
+  tuned weights: survival with Wilson 95 % intervals and a two-proportion
+  test, and the unpushed trot's tracking with each.
 * **poor start** — `benchmarks/tuning/poor_start.toml`: every Q and R entry
   1.0 (the unpushed 10 s trot falls: shown), tuned by `jaxmpc.tune`; the
   held-out validation set trots 10 s through pushes. Its folder (report,
@@ -105,21 +110,27 @@ def part_cost() -> list[str]:
     return lines
 
 
+def _tune_into(config, name: str):
+    """Run ``config`` into ``RESULTS/name`` (replaced); returns ``(folder, TuneResult, wall s)``."""
+    from jaxmpc._tuning import tune
+
+    out = RESULTS / name
+    shutil.rmtree(out, ignore_errors=True)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    result = tune(config, str(out), progress=True)
+    return out, result, time.perf_counter() - t0
+
+
 def part_poor_start() -> list[str]:
     from jaxmpc import LoopConfig, Weights, simulate, standing_start
-    from jaxmpc._tuning import tune
     from jaxmpc._tuning_config import load_tune_config
 
     path = ROOT / "benchmarks" / "tuning" / "poor_start.toml"
     config = load_tune_config(path)
     ones = simulate(standing_start("trot", config.speed, weights=Weights(Q=np.ones(12), R=np.ones(24))),
                     LoopConfig(duration=10.0, log="summary")).stats
-    out = RESULTS / "poor_start"
-    shutil.rmtree(out, ignore_errors=True)
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    result = tune(config, str(out), progress=True)
-    wall = time.perf_counter() - t0
+    out, result, wall = _tune_into(config, "poor_start")
     tuned = simulate(standing_start("trot", config.speed, weights=result.weights),
                      LoopConfig(duration=10.0, log="summary")).stats
     h = result.history
@@ -142,9 +153,80 @@ def part_poor_start() -> list[str]:
             f"training solves that did not converge: {int(np.sum(h['train_failures']))}."]
 
 
+def _sweep_survival(config_path, weights, work, name):
+    """Run the held-out sweep with ``weights`` (a weights file or None: Table I) on 2 processes; (k, n, folder)."""
+    import dataclasses as dc
+    import subprocess
+
+    from jaxmpc import load_sweep
+    from jaxmpc._sweep_config import load_sweep_config, sweep_config_to_toml
+
+    config = dc.replace(load_sweep_config(config_path), weights=weights)
+    path = work / f"{name}.toml"
+    path.write_text(sweep_config_to_toml(config))
+    out = work / name
+    subprocess.run([sys.executable, "-m", "jaxmpc", "sweep", str(path), "--out", str(out), "--processes", "2",
+                    "--no-progress", "--no-report"], check=True, stdout=subprocess.DEVNULL)
+    survived = load_sweep(out)["survived"]
+    return int(survived.sum()), int(survived.size)
+
+
+def _two_proportion_p(k1, n1, k2, n2) -> tuple[float, float]:
+    """Pooled two-proportion z statistic and its one-sided p-value for p2 > p1."""
+    import math
+
+    p = (k1 + k2) / (n1 + n2)
+    se = math.sqrt(p * (1 - p) * (1 / n1 + 1 / n2))
+    z = (k2 / n2 - k1 / n1) / se
+    return z, 0.5 * math.erfc(z / math.sqrt(2))
+
+
+def part_push_recovery() -> list[str]:
+    import tempfile
+
+    from jaxmpc import LoopConfig, Weights, simulate, standing_start
+    from jaxmpc._sweep_analysis import wilson
+    from jaxmpc._tuning_config import load_tune_config
+
+    config = load_tune_config(ROOT / "benchmarks" / "tuning" / "push_recovery.toml")
+    out, result, wall = _tune_into(config, "push_recovery")
+    heldout = ROOT / "benchmarks" / "tuning" / "push_recovery_heldout.toml"
+    with tempfile.TemporaryDirectory() as tmp:
+        work = pathlib.Path(tmp)
+        k1, n1 = _sweep_survival(heldout, None, work, "table1")
+        k2, n2 = _sweep_survival(heldout, str(out / "weights.toml"), work, "tuned")
+    z, p = _two_proportion_p(k1, n1, k2, n2)
+    (l1, h1), (l2, h2) = (tuple(float(x) for x in wilson(k, n)) for k, n in ((k1, n1), (k2, n2)))
+
+    def steady(weights):
+        s = simulate(standing_start("trot", config.speed, weights=weights), LoopConfig(duration=5.0, log="summary"))
+        return float(s.stats.speed_error / max(int(s.stats.samples), 1)), bool(s.stats.fallen)
+
+    e1, f1 = steady(Weights())
+    e2, f2 = steady(result.weights)
+    h = result.history
+    lines = ["### Push recovery from Table I", "",
+             f"`benchmarks/tuning/push_recovery.toml`: {config.steps} Adam steps (learning rate "
+             f"{config.learning_rate}) from Table I on {config.train.samples} training rollouts of "
+             f"{config.train.duration} s with pushes of 15–25 N s in any direction; {wall:.0f} s. Held out: "
+             f"`benchmarks/tuning/push_recovery_heldout.toml`, {n1} rollouts of 5 s with a 20 N s push in a uniformly "
+             "random direction at 1–3 s (its own seed), run by `jaxmpc sweep --processes 2` with each weight set.", "",
+             "| weights | held-out survived | Wilson 95 % | unpushed 5 s trot: mean speed error (m/s) |",
+             "| --- | --- | --- | --- |",
+             f"| Table I | {k1}/{n1} = {k1 / n1:.1%} | [{l1:.1%}, {h1:.1%}] | {e1:.4f}{' (fell)' if f1 else ''} |",
+             f"| tuned (step {result.best_step}) | {k2}/{n2} = {k2 / n2:.1%} | [{l2:.1%}, {h2:.1%}] | "
+             f"{e2:.4f}{' (fell)' if f2 else ''} |", "",
+             f"Two-proportion z-test (pooled), tuned > Table I: z = {z:.2f}, one-sided p = {p:.2g} "
+             f"({'significant' if p < 0.05 else 'not significant'} at 0.05). Validation set during tuning: "
+             f"{h['validation_survived'][0]:.0%} → {h['validation_survived'][result.best_step]:.0%} of "
+             f"{config.validation.samples}. Weights beside Table I: "
+             "`benchmarks/tuning/results/push_recovery/report.md`."]
+    return lines
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", choices=("cost", "poor_start"), default=None)
+    ap.add_argument("--only", choices=("cost", "poor_start", "push_recovery"), default=None)
     args = ap.parse_args()
     import jax
 
@@ -157,6 +239,8 @@ def main() -> int:
         parts += part_cost() + [""]
     if args.only in (None, "poor_start"):
         parts += part_poor_start() + [""]
+    if args.only in (None, "push_recovery"):
+        parts += part_push_recovery() + [""]
     if args.only:
         print("\n".join(parts))
         return 0

@@ -86,6 +86,7 @@ from jaxmpc._tuning_loss import weights_from_params as weights_from_params
 from jaxmpc._tuning import tune as tune
 from jaxmpc._tuning import TuneResult as TuneResult
 from jaxmpc._tuning import tuning_set as tuning_set
+from jaxmpc._tuning import loss_and_grad as tuning_loss_and_grad
 from jaxmpc._tuning import TuningSet as TuningSet
 from jaxmpc._tuning import load_tuning as load_tuning
 from jaxmpc._tuning import weights_to_toml as weights_to_toml
@@ -192,6 +193,7 @@ __all__ = [
     "tune",
     "TuneResult",
     "tuning_set",
+    "tuning_loss_and_grad",
     "TuningSet",
     "load_tuning",
     "weights_to_toml",

@@ -9,15 +9,57 @@ compilation cache (``$JAXMPC_CACHE_DIR``, default ``~/.cache/jaxmpc/jax``;
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 
 from jaxmpc._params import LEVER_ARMS
 
 
+def _gait_help() -> str:
+    from jaxmpc._gaits import GAITS
+
+    return "gait name: " + ", ".join(GAITS)
+
+
+def _flag_number(flag: str, value: float, low: float, high: float) -> float:
+    """A finite number in [low, high], or a ``ValueError`` naming the flag."""
+    if not math.isfinite(value):
+        raise ValueError(f"{flag} must be a finite number, got {value}")
+    if not low <= value <= high:
+        raise ValueError(f"{flag} must be in [{low:g}, {high:g}], got {value:g}")
+    return value
+
+
+def _flag_int(flag: str, value: int | None, low: int, high: int) -> int | None:
+    if value is not None and not low <= value <= high:
+        raise ValueError(f"{flag} must be an integer in [{low}, {high}], got {value}")
+    return value
+
+
+def _npz_destination(flag: str, path: str) -> str:
+    """The ``.npz`` path a problem is written to (``.npz`` added if missing), its folder created now."""
+    path = path if path.endswith(".npz") else path + ".npz"
+    if os.path.isdir(path):
+        raise ValueError(f"{flag} {path}: is a folder, not a file")
+    _writable_folder(f"{flag} {path}: its folder", os.path.dirname(os.path.abspath(path)))
+    return path
+
+
+def _writable_folder(what: str, folder: str) -> None:
+    """Create ``folder`` now (before any work) and check that it can be written; ``what`` names it."""
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError as err:
+        raise ValueError(f"{what} cannot be created ({err.strerror or err})") from None
+    if not os.access(folder, os.W_OK):
+        raise ValueError(f"{what} is not writable")
+
+
 def _add_problem(sub) -> None:
-    p = sub.add_parser("problem", help="build one PR-MPC problem and write it as .npz")
-    p.add_argument("--gait", required=True, help="gait name, e.g. trot, bound, rotary_gallop")
+    p = sub.add_parser("problem", help="build one PR-MPC problem and write it as .npz",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--gait", required=True, help=_gait_help())
     p.add_argument("--speed", type=float, default=0.0, help="commanded forward speed, m/s")
     p.add_argument("--yaw-rate", type=float, default=0.0, help="commanded yaw rate, rad/s")
     p.add_argument("--phase", type=int, default=0, help="gait phase that starts now")
@@ -25,7 +67,7 @@ def _add_problem(sub) -> None:
                    help="perturb roll, pitch (±0.3 rad), velocity (±0.5 m/s), height (±0.05 m)")
     p.add_argument("--horizon", type=int, default=None, help="phases N (default: the gait's)")
     p.add_argument("--divisions", type=int, default=4, help="divisions K per stance phase")
-    p.add_argument("--out", required=True, help="output .npz file")
+    p.add_argument("--out", required=True, help="output .npz file (.npz is added if missing)")
 
 
 def _cmd_problem(args) -> int:
@@ -37,6 +79,13 @@ def _cmd_problem(args) -> int:
     from jaxmpc._scenarios import scenario_problem
 
     gait = get_gait(args.gait)
+    _flag_number("--speed", args.speed, -5.0, 5.0)
+    _flag_number("--yaw-rate", args.yaw_rate, -3.0, 3.0)
+    _flag_int("--phase", args.phase, 0, gait.n_phases - 1)
+    _flag_int("--seed", args.seed, 0, 2**32 - 1)
+    _flag_int("--horizon", args.horizon, 1, 8)
+    _flag_int("--divisions", args.divisions, 1, 64)
+    out = _npz_destination("--out", args.out)
     params = Params()
     n_phases = gait.n_phases if args.horizon is None else args.horizon
     problem = scenario_problem(gait, args.speed, args.yaw_rate, args.phase, args.seed, params=params,
@@ -47,19 +96,20 @@ def _cmd_problem(args) -> int:
         "K": args.divisions, "z0": params.z0, "W": params.body_width, "L": params.body_length,
         "cmd": np.array([args.speed, 0.0, args.yaw_rate]), "seed": -1 if args.seed is None else args.seed,
     }
-    save_problem(args.out, problem, meta=meta)
+    save_problem(out, problem, meta=meta)
     T = problem.dt.shape[0]
-    print(f"wrote {args.out}: gait {gait.name}, phase {args.phase}, N={n_phases}, K={args.divisions}, "
+    print(f"wrote {out}: gait {gait.name}, phase {args.phase}, N={n_phases}, K={args.divisions}, "
           f"T={T} stages ({int((np.asarray(problem.dt) > 0).sum())} active), "
           f"{(T + 1) * 12 + T * 24} variables")
     return 0
 
 
 def _add_solve(sub) -> None:
-    p = sub.add_parser("solve", help="solve a problem file (ours or the reference layout)")
+    p = sub.add_parser("solve", help="solve a problem file (ours or the reference layout); exit status 1 if the "
+                                     "solve did not converge", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("file", help="problem .npz")
     p.add_argument("--out", default=None, help="write the problem with its solution (sol_* keys) here")
-    p.add_argument("--max-iterations", type=int, default=50)
+    p.add_argument("--max-iterations", type=int, default=50, help="interior-point iterations at most")
     p.add_argument("--verbose", action="store_true", help="print every iteration")
 
 
@@ -74,6 +124,8 @@ def _cmd_solve(args) -> int:
     from jaxmpc._solver import solve_jit
     from jaxmpc._solver_types import SolverOptions, Status
 
+    _flag_int("--max-iterations", args.max_iterations, 1, 10_000)
+    out = None if args.out is None else _npz_destination("--out", args.out)
     f = load_problem(args.file)
     slots, holds = required_sizes(f.problem)
     options = SolverOptions(max_iterations=args.max_iterations, max_slots=slots, max_footholds=holds,
@@ -98,21 +150,22 @@ def _cmd_solve(args) -> int:
     print(f"stationarity     {float(sol.stationarity):.3e}")
     print(f"complementarity  {float(sol.complementarity):.3e}")
     print(f"solve time       {np.median(times) * 1e3:.3f} ms median of 20 (compile {compile_s:.1f} s)")
-    if args.out:
+    if out:
         meta = dict(f.meta)
         meta.pop("format", None)
-        save_problem(args.out, f.problem, meta=meta, solution={
+        save_problem(out, f.problem, meta=meta, solution={
             "X": sol.X, "U": sol.U, "obj": sol.objective, "iters": sol.iterations,
             "max_violation": sol.violation, "stationarity": sol.stationarity,
             "complementarity": sol.complementarity, "status": sol.status,
             "friction_multiplier": sol.friction_multiplier, "reach_multiplier": sol.reach_multiplier})
-        print(f"wrote {args.out}")
+        print(f"wrote {out}")
     return 0 if status == Status.SUCCESS else 1
 
 
 def _add_run(sub) -> None:
-    p = sub.add_parser("run", help="closed-loop PR-MPC run: summary table, summary.json, plots and a GIF")
-    p.add_argument("--gait", default="trot", help="gait name, e.g. trot, bound, rotary_gallop")
+    p = sub.add_parser("run", help="closed-loop PR-MPC run: summary table, summary.json, plots and a GIF",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--gait", default="trot", help=_gait_help())
     p.add_argument("--speed", type=float, default=1.0, help="commanded forward speed, m/s")
     p.add_argument("--yaw-rate", type=float, default=0.0, help="commanded yaw rate, rad/s")
     p.add_argument("--duration", type=float, default=5.0, help="simulated time, s")
@@ -125,8 +178,69 @@ def _add_run(sub) -> None:
     p.add_argument("--weights", default=None, metavar="FILE",
                    help="cost weights file (.toml or .npz with Q (12), R (24); e.g. a tuning's weights.toml); "
                         "default Table I")
-    p.add_argument("--out", default="out", help="output folder")
+    p.add_argument("--out", default="out", help="output folder (this run's files in it are replaced)")
     p.add_argument("--no-gif", action="store_true", help="skip the animation")
+
+
+# What `jaxmpc run` writes into its folder: a new run first removes them (no stale GIF beside a new summary).
+_RUN_FILES = ("summary.json", "states.png", "footfalls.png", "animation.gif")
+# The full log of `run` (every phase's record and plan) is kept in memory: refuse runs whose log would not fit.
+_LOG_LIMIT_BYTES = 2 * 2**30
+
+
+def _run_folder(out: str) -> None:
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ValueError(f"--out {out}: exists and is not a folder")
+    _writable_folder(f"--out {out}", out)
+    for name in _RUN_FILES:
+        path = os.path.join(out, name)
+        if os.path.isfile(path):
+            os.unlink(path)
+
+
+class _stage:
+    """A line per stage of a command, with its wall time: ``  label ... done in 2.1 s``."""
+
+    def __init__(self, label: str):
+        self.label = label
+
+    def __enter__(self):
+        import time
+
+        self.start = time.perf_counter()
+        print(f"  {self.label} ...", end="", flush=True)
+
+    def __exit__(self, kind, value, tb):
+        import time
+
+        print(f" {'done' if kind is None else 'stopped'} in {time.perf_counter() - self.start:.1f} s", flush=True)
+        return False
+
+
+def _applied_pushes(rollout, pushes) -> list[dict]:
+    """Each ``--push`` with the phase start at which it was applied (``None``: never, it came too late)."""
+    import numpy as np
+
+    times = np.asarray(rollout.log.time)
+    kicked = np.any(np.asarray(rollout.log.push) != 0, axis=-1) & np.asarray(rollout.log.running)
+    out = []
+    for t, j in pushes:
+        later = np.flatnonzero((times >= t - 1e-9) & kicked)
+        out.append({"time": t, "impulse": j, "applied_at": float(times[later[0]]) if later.size else None})
+    return out
+
+
+def _check_log_size(gait, duration: float) -> None:
+    """Refuse a ``--duration`` whose full log would not fit in memory (estimated before compiling)."""
+    phases = duration / (gait.period / gait.n_phases) + 1
+    T, K = gait.n_phases * 4, 4
+    # per phase: the plan (T+1)·12 + T·24, the measured state and footholds, K division records, timing
+    floats = (T + 1) * 12 + T * 24 + 64 + K * 48
+    need = phases * floats * 8
+    if need > _LOG_LIMIT_BYTES:
+        raise ValueError(f"--duration {duration:g}: the run's full log would need about {need / 2**30:.3g} GiB "
+                         f"(limit {_LOG_LIMIT_BYTES / 2**30:.0f} GiB); run a shorter one, or in Python "
+                         "simulate(..., LoopConfig(log=\"summary\")), which keeps only summaries")
 
 
 def _parse_push(text: str):
@@ -145,15 +259,25 @@ def _cmd_run(args) -> int:
     import json
     import math
 
-    from jaxmpc._experiments import json_ready, simulate, summary
+    from jaxmpc._experiments import json_ready, simulate, summary, time_solves
+    from jaxmpc._files import atomic_write
     from jaxmpc._scenario import LoopConfig, make_pushes, standing_start
     from jaxmpc._gaits import get_gait
     from jaxmpc._plots import animate_rollout, plot_footfalls, plot_states
 
     gait = get_gait(args.gait)
+    _flag_number("--speed", args.speed, -5.0, 5.0)
+    _flag_number("--yaw-rate", args.yaw_rate, -3.0, 3.0)
     if not math.isfinite(args.duration) or args.duration <= 0:
-        raise ValueError(f"--duration must be positive, got {args.duration}")
+        raise ValueError(f"--duration must be a finite number > 0, got {args.duration}")
+    _check_log_size(gait, args.duration)
     pushes = [_parse_push(p) for p in args.push]
+    for t, j in pushes:
+        if not (math.isfinite(t) and all(math.isfinite(v) for v in j)):
+            raise ValueError(f"--push {t}:{','.join(map(str, j))}: time and impulse must be finite")
+        if not 0.0 <= t < args.duration:
+            raise ValueError(f"--push at {t} s: must be in [0, --duration {args.duration}) s, or it is never applied")
+    _run_folder(args.out)
     from jaxmpc._sweep_draws import load_weights
 
     try:
@@ -166,27 +290,36 @@ def _cmd_run(args) -> int:
     config = LoopConfig(n_phases=gait.n_phases, divisions=4, duration=args.duration,
                         angular_rate=args.angular_rate)
     print(f"jaxmpc run: {gait.name} at {args.speed} m/s, yaw rate {args.yaw_rate} rad/s, {args.duration} s, "
-          f"{args.lever_arm} lever arm, ω measured as {args.angular_rate} rates (compiling, then simulating) ...",
-          flush=True)
-    rollout = simulate(scenario, config, timing="per_solve")
-    s = summary(rollout)
-    os.makedirs(args.out, exist_ok=True)
-
-    s = json_ready(s)
-    with open(os.path.join(args.out, "summary.json"), "w") as fh:
-        json.dump(s, fh, indent=2, sort_keys=True)
+          f"{args.lever_arm} lever arm, ω measured as {args.angular_rate} rates", flush=True)
+    with _stage("compiling and simulating (compiled programs are cached for the next run)"):
+        rollout = simulate(scenario, config)
+    with _stage(f"timing each of the {int(rollout.stats.solves)} solves again, alone"):
+        rollout = rollout._replace(solve_seconds=time_solves(scenario, rollout, config))
+    s = json_ready(summary(rollout))
+    s["pushes"] = _applied_pushes(rollout, pushes)
+    for p in s["pushes"]:
+        if p["applied_at"] is None:
+            print(f"jaxmpc run: warning: the push at {p['time']} s came after the last phase start and was not "
+                  "applied", file=sys.stderr)
+    atomic_write(os.path.join(args.out, "summary.json"),
+                 lambda fh: fh.write(json.dumps(s, indent=2, sort_keys=True, allow_nan=False).encode()))
     width = max(len(k) for k in s)
     for key in sorted(s):
         value = s[key]
-        if isinstance(value, dict):
+        if key == "pushes":
+            value = "; ".join(f"{p['impulse']} N s at {p['time']} s (applied at {p['applied_at']})"
+                              for p in value) or "none"
+        elif isinstance(value, dict):
             value = ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in value.items())
         elif isinstance(value, float):
             value = f"{value:.4g}"
         print(f"  {key:<{width}}  {value}")
-    plot_states(rollout, os.path.join(args.out, "states.png"), title=f"{gait.name} at {args.speed} m/s")
-    plot_footfalls({gait.name: rollout}, os.path.join(args.out, "footfalls.png"))
+    with _stage("plotting"):
+        plot_states(rollout, os.path.join(args.out, "states.png"), title=f"{gait.name} at {args.speed} m/s")
+        plot_footfalls({gait.name: rollout}, os.path.join(args.out, "footfalls.png"))
     if not args.no_gif:
-        animate_rollout(rollout, os.path.join(args.out, "animation.gif"), stride=5)
+        with _stage("animating (real time)"):
+            animate_rollout(rollout, os.path.join(args.out, "animation.gif"))
     print(f"wrote {args.out}/summary.json, states.png, footfalls.png" + ("" if args.no_gif else ", animation.gif"))
     return 0
 
@@ -359,18 +492,48 @@ def _use_compilation_cache(jax) -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
+def _exit_on_interrupt(command: str) -> None:
+    """Ctrl-C exits at once with status 130 and one line, even in the middle of a compile.
+
+    Python sees a KeyboardInterrupt only when XLA hands control back (a compile
+    can take tens of seconds), so the signal handler itself exits.  Every file
+    a command writes is written atomically: what is on disk stays whole.  Not
+    for a ``sweep --processes N`` parent, which stops its workers on the
+    KeyboardInterrupt (it only waits on them, so that comes at once).
+    """
+    import signal
+
+    def stop(signum, frame):
+        os.write(2, f"jaxmpc {command}: interrupted\n".encode())
+        os._exit(130)
+
+    signal.signal(signal.SIGINT, stop)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the ``jaxmpc`` command line."""
-    parser = argparse.ArgumentParser(prog="jaxmpc", description=__doc__.splitlines()[0])
+    from jaxmpc._files import package_version
+
+    parser = argparse.ArgumentParser(
+        prog="jaxmpc", description="Policy-regularized MPC of quadruped gaits (Bledt, Wensing, Kim) in JAX.",
+        epilog="Exit status: 0 done; 1 the work ran but did not succeed (solve: not converged); 2 bad arguments or "
+               "files (one line on stderr); 130 interrupted. Compiled programs are cached in $JAXMPC_CACHE_DIR "
+               "(default ~/.cache/jaxmpc/jax; JAXMPC_CACHE_DIR=off to disable).")
+    parser.add_argument("--version", action="version", version=f"jaxmpc {package_version()}")
     parser.add_argument("--float32", action="store_true", help="compute in float32 (default float64)")
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_problem(sub)
     _add_solve(sub)
     _add_run(sub)
     _add_reproduce(sub)
     _add_sweep(sub)
     _add_tune(sub)
+    for p in sub.choices.values():  # --float32 after the command as well (it only ever switches it on)
+        p.add_argument("--float32", action="store_true", default=argparse.SUPPRESS,
+                       help="compute in float32 (default float64)")
     args = parser.parse_args(argv)
+    if argv is None and not (args.command == "sweep" and getattr(args, "processes", 1) > 1):
+        _exit_on_interrupt(args.command)
     import jax
 
     jax.config.update("jax_enable_x64", not args.float32)

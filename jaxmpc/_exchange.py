@@ -9,11 +9,13 @@ with ``allow_pickle=False``: loading never unpickles.
 from __future__ import annotations
 
 import os
+import zipfile
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
 
+from jaxmpc._files import atomic_write
 from jaxmpc._problem import Problem, problem_shapes
 from jaxmpc._validation import check_array
 
@@ -30,6 +32,43 @@ _REQUIRED = ("x0", "xd", "uref", "Q", "R", "QT", "dt", "contact", "link", "psi_d
 _OPTIONAL = ("pref", "commands", "t_nodes", "touchdown_rel", "phase_id", "arm_lag")
 _NAN_OK = {"pref", "touchdown_rel"}
 _BOOL = {"contact", "link", "foothold_fixed"}
+# Sign conditions: weights and step lengths ≥ 0; mass, inertia, friction and reach > 0.
+_NONNEG = {"dt", "Q", "R", "QT"}
+_POSITIVE = {"m", "inertia", "mu", "lmax"}
+
+
+def _read_npz(path: str) -> dict[str, np.ndarray]:
+    """The arrays of the ``.npz`` archive ``path``, or a ``ValueError`` that names the file and what is wrong."""
+    what = f"problem file {path!r}"
+    try:
+        with open(path, "rb") as fh:
+            magic = fh.read(6)
+    except OSError as err:
+        raise ValueError(f"cannot read {what}: {err.strerror or err}") from None
+    if not magic:
+        raise ValueError(f"{what} is empty")
+    if magic.startswith(b"\x93NUMPY"):
+        raise ValueError(f"{what} is a single .npy array, not an .npz archive of named arrays")
+    if not magic.startswith(b"PK"):
+        raise ValueError(f"{what} is not an .npz archive (a zip file of .npy arrays)")
+    with open(path, "rb") as fh:  # our handle: closed even when numpy fails half way through the archive
+        try:
+            data = np.load(fh, allow_pickle=False)
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+            raise ValueError(f"{what} is damaged or truncated: not a readable .npz archive ({err})") from None
+        arrays = {}
+        with data:
+            for key in data.files:
+                try:
+                    arrays[key] = data[key]
+                except ValueError as err:
+                    if "allow_pickle" in str(err) or "Object arrays" in str(err):
+                        raise ValueError(f"{what}: key {key!r} holds Python objects; jaxmpc reads only numbers, "
+                                         "booleans and strings") from None
+                    raise ValueError(f"{what}: key {key!r} cannot be read ({err})") from None
+                except (OSError, EOFError, zipfile.BadZipFile) as err:
+                    raise ValueError(f"{what} is damaged: key {key!r} cannot be read ({err})") from None
+    return arrays
 
 
 class ProblemFile(NamedTuple):
@@ -49,8 +88,10 @@ class ProblemFile(NamedTuple):
 
 
 def save_problem(path: str | os.PathLike, problem: Problem, *, meta: dict[str, Any] | None = None,
-                 solution: dict[str, Any] | None = None) -> None:
-    """Write a problem (and optionally its solution) to ``path`` (``.npz``).
+                 solution: dict[str, Any] | None = None) -> str:
+    """Write a problem (and optionally its solution) to ``path`` (``.npz`` added if missing); returns the path.
+
+    The file is written to a temporary name and renamed: never half a file.
 
     Args:
         path: output file.
@@ -71,7 +112,10 @@ def save_problem(path: str | os.PathLike, problem: Problem, *, meta: dict[str, A
     for key, value in out.items():
         if value.dtype == object:
             raise ValueError(f"cannot store key {key!r}: object arrays are not allowed")
-    np.savez(path, **out)
+    path = os.fspath(path)
+    path = path if path.endswith(".npz") else path + ".npz"  # as numpy.savez names it
+    atomic_write(path, lambda fh: np.savez(fh, **out))
+    return path
 
 
 def load_problem(path: str | os.PathLike) -> ProblemFile:
@@ -84,12 +128,7 @@ def load_problem(path: str | os.PathLike) -> ProblemFile:
     Raises:
         ValueError: naming the missing or malformed key.
     """
-    try:
-        data = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as err:
-        raise ValueError(f"cannot read problem file {os.fspath(path)!r}: {err}") from None
-    with data:
-        arrays = {k: data[k] for k in data.files}
+    arrays = _read_npz(os.fspath(path))
     if "format" in arrays:
         version = arrays["format"]
         version = version.item() if version.shape == () else version
@@ -101,6 +140,12 @@ def load_problem(path: str | os.PathLike) -> ProblemFile:
         raise ValueError(f"problem file {os.fspath(path)!r} lacks keys: {', '.join(missing)}")
     if arrays["dt"].ndim != 1 or arrays["dt"].size < 2:
         raise ValueError(f"key 'dt' must be a 1-D array of at least 2 stages, got shape {arrays['dt'].shape}")
+    T = arrays["dt"].shape[0]
+    stages = {k: np.shape(arrays[k])[0] - (k == "xd") for k in ("xd", "uref", "contact") if np.ndim(arrays[k])}
+    if stages and len(set(stages.values())) == 1 and T not in stages.values():
+        # Every other stage-indexed key agrees on a horizon: dt is the one that is off.
+        other = next(iter(stages.values()))
+        raise ValueError(f"key 'dt' has {T} stages but {', '.join(stages)} have {other}: dt is inconsistent")
     shapes = problem_shapes(arrays["dt"].shape[0])
     dtype = jnp.asarray(0.0).dtype
     fields = {}
@@ -110,14 +155,21 @@ def load_problem(path: str | os.PathLike) -> ProblemFile:
             continue
         value, label = arrays[key], f"key {key!r}"
         if key in _BOOL or key == "phase_id":
-            check_array(label, value, shapes[name], finite=False)
+            numbers = check_array(label, value, shapes[name])  # NaN would cast to True / an arbitrary int
+            if key in _BOOL and not np.all((numbers == 0) | (numbers == 1)):
+                raise ValueError(f"{label} must hold booleans (0 or 1)")
+            if key == "phase_id" and not (np.all(numbers == np.round(numbers)) and np.all(numbers >= -1)):
+                raise ValueError(f"{label} must hold integers ≥ -1 (-1: padding)")
             fields[name] = jnp.asarray(value.astype(bool if key in _BOOL else np.int32))
         else:
             # check_array would read a string array of digits as numbers; a file must store numbers.
             if not np.issubdtype(value.dtype, np.number):
                 raise ValueError(f"{label} must be numeric, got dtype {value.dtype}")
-            check_array(label, value, shapes[name], allow_nan=key in _NAN_OK, nonneg=key == "dt")
+            check_array(label, value, shapes[name], allow_nan=key in _NAN_OK, nonneg=key in _NONNEG,
+                        positive=key in _POSITIVE)
             fields[name] = jnp.asarray(value, dtype)
+    if not np.any(arrays["dt"] > 0):
+        raise ValueError("key 'dt' must have at least one stage with dt > 0 (all are zero)")
     problem = Problem(**fields)
     used = {_KEY.get(n, n) for n in Problem._fields}
     meta = {k: (v.item() if v.shape == () else v) for k, v in arrays.items()

@@ -385,10 +385,12 @@ def summary(rollout: Rollout) -> dict:
 
 
 def json_ready(value):
-    """A JSON-friendly copy of a :func:`summary` (or any nest of dicts, sequences and scalars).
+    """A strict-JSON copy of a :func:`summary` (or any nest of dicts, sequences and scalars).
 
     Booleans and integers keep their type (counts stay integers), other
-    numbers become floats, anything else its ``str``.
+    numbers become floats — ``None`` (JSON ``null``) where not finite, e.g. the
+    ``fall_time`` of a rollout that did not fall: strict parsers reject
+    ``Infinity`` — and anything else its ``str``.
     """
     if isinstance(value, dict):
         return {k: json_ready(v) for k, v in value.items()}
@@ -400,7 +402,10 @@ def json_ready(value):
         return bool(value)
     if isinstance(value, (int, np.integer)):
         return int(value)
+    if value is None:
+        return None
     try:
-        return float(value)
+        number = float(value)
     except (TypeError, ValueError):
         return str(value)
+    return number if math.isfinite(number) else None

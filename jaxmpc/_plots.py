@@ -259,17 +259,23 @@ def _box_edges(p, R, length, width, height):
     return world, edges
 
 
-def animate_rollout(rollout, path, *, index=None, params: Params | None = None, fps: int = 20, stride: int = 1,
-                    force_scale: float | None = None, body_height: float = 0.1, dpi: int = 60) -> str:
+def animate_rollout(rollout, path, *, index=None, params: Params | None = None, fps: float | None = None,
+                    stride: int = 1, speed: float = 1.0, force_scale: float | None = None, body_height: float = 0.1,
+                    dpi: int = 60) -> str:
     """A GIF of the body (box), legs, stance feet and force arrows, one frame per division.
+
+    By default it plays at real time (``speed`` 1): the frame rate follows the
+    simulated time between frames; the title gives the time and any speed-up.
 
     Args:
         rollout: a full-log rollout.
         path: output ``.gif`` file (written with Pillow).
         index: member of a batched rollout.
         params: body geometry (default Table II).
-        fps: frames per second of the GIF.
+        fps: frames per second of the GIF; ``None`` (default): ``speed`` times
+            real time.
         stride: keep every ``stride``-th division.
+        speed: playback speed-up over real time when ``fps`` is ``None``.
         force_scale: arrow length per newton, m/N (default: 0.3 m for the
             body weight).
         body_height: drawn thickness of the box, m.
@@ -295,6 +301,15 @@ def animate_rollout(rollout, path, *, index=None, params: Params | None = None, 
         for k in range(K):
             frames.append((n, k))
     frames = frames[::stride] or [(0, 0)]
+    times = np.asarray([float(log.division_time[n, k]) for n, k in frames])
+    if fps is None:
+        if not (isinstance(speed, (int, float)) and np.isfinite(speed) and speed > 0):
+            raise ValueError(f"speed must be a positive number, got {speed!r}")
+        step = float(np.median(np.diff(times))) if len(times) > 1 else 0.05
+        fps = speed / max(step, 1e-3)
+    elif not (isinstance(fps, (int, float)) and np.isfinite(fps) and fps > 0):
+        raise ValueError(f"fps must be a positive number or None, got {fps!r}")
+    playback = fps * (float(np.median(np.diff(times))) if len(times) > 1 else 1.0 / fps)
     rotations = _as_numpy(_rotation_matrices, [log.states.q[n, k] for n, k in frames])
 
     import mpl_toolkits.mplot3d  # noqa: F401  (registers the 3d projection)
@@ -330,7 +345,9 @@ def animate_rollout(rollout, path, *, index=None, params: Params | None = None, 
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.set_zlabel("z (m)")
-        ax.set_title(f"t = {float(log.division_time[n, k]):.3f} s")
+        ax.locator_params(nbins=4)  # few ticks: no overlapping labels on the small 3-D axes
+        pace = "real time" if abs(playback - 1.0) < 0.05 else f"{playback:.2g}× real time"
+        ax.set_title(f"t = {times[i]:.2f} s ({pace})")
         return ()
 
     anim = FuncAnimation(fig, draw, frames=len(frames), blit=False, cache_frame_data=False)

@@ -400,6 +400,8 @@ def validate_problem(problem: Problem, *, name: str = "problem") -> None:
         raise ValueError(f"{name}.dt must have at least 2 stages, got shape {dt_shape}")
     batch, shapes = dt_shape[:-1], problem_shapes(dt_shape[-1])
     for field in _REQUIRED_FIELDS:
-        # dt keeps the sign-only check solve_problem has always made of it.
-        check_array(f"{name}.{field}", getattr(problem, field), batch + shapes[field],
-                    finite=field != "dt", nonneg=field == "dt")
+        # Weights and step lengths ≥ 0; mass, inertia, friction coefficient and reach > 0.
+        arr = check_array(f"{name}.{field}", getattr(problem, field), batch + shapes[field],
+                          nonneg=field in ("dt", "Q", "R", "QT"), positive=field in ("mass", "inertia", "mu", "lmax"))
+        if field == "dt" and not isinstance(arr, jax.core.Tracer) and not np.all(np.any(arr > 0, axis=-1)):
+            raise ValueError(f"{name}.dt must have at least one stage with dt > 0 (all are zero)")

@@ -42,6 +42,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from jaxmpc._params import Params, hip_offsets
+from jaxmpc._validation import check_array
 from jaxmpc._rotations import (
     euler_rates,
     euler_to_quat,
@@ -109,7 +110,12 @@ def truth_state(p, euler, v, w) -> TruthState:
 
     Returns:
         The state, with ``q = euler_to_quat(euler)``.
+
+    Raises:
+        ValueError: for a concrete argument that is not a finite real (3,) vector
+            (a traced one, inside jit or vmap, has its shape checked only).
     """
+    p, euler, v, w = (check_array(name, x, (3,)) for name, x in (("p", p), ("euler", euler), ("v", v), ("w", w)))
     return TruthState(
         p=_as_float(p), q=euler_to_quat(_as_float(euler)), v=_as_float(v), w=_as_float(w)
     )

@@ -15,6 +15,8 @@ import os
 
 import numpy as np
 
+from jaxmpc._experiments import json_ready
+from jaxmpc._files import atomic_write
 from jaxmpc._sweep import load_sweep
 from jaxmpc._sweep_analysis import CARDINAL, WINDOW, angle_distance, impulse_95, region, survival, wilson
 from jaxmpc._sweep_config import load_sweep_config
@@ -157,17 +159,6 @@ def summarize(out: str, results: dict | None = None) -> dict:
     return summary
 
 
-def _strict(value):
-    """JSON-safe: non-finite numbers become ``null`` (strict parsers reject ``Infinity``)."""
-    if isinstance(value, dict):
-        return {k: _strict(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_strict(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
 def write_report(out: str) -> str:
     """Write ``DIR/report.md``, ``DIR/summary.json`` and the figures under ``DIR/figures``; returns the report path."""
     results = load_sweep(out)
@@ -207,11 +198,7 @@ def write_report(out: str) -> str:
     plot_histograms(results, os.path.join(figures, "histograms.png"))
     lines += ["## Distributions", "", "![histograms](figures/histograms.png)", ""]
     path = os.path.join(out, "report.md")
-    tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
-        fh.write("\n".join(lines))
-    os.replace(tmp, path)
-    with open(os.path.join(out, "summary.json.tmp"), "w") as fh:
-        json.dump(_strict(s), fh, indent=2, allow_nan=False)
-    os.replace(os.path.join(out, "summary.json.tmp"), os.path.join(out, "summary.json"))
+    atomic_write(path, lambda fh: fh.write("\n".join(lines).encode()))
+    atomic_write(os.path.join(out, "summary.json"),
+                 lambda fh: fh.write(json.dumps(json_ready(s), indent=2, allow_nan=False).encode()))
     return path

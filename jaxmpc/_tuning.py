@@ -37,7 +37,7 @@ from jaxmpc._validation import check_choice
 from jaxmpc._tuning_loss import (LossSpec, TuneParams, batch_loss, loss_config, params_from_weights,
                                  weights_from_params)
 
-__all__ = ["FORMAT", "TuneResult", "TuningSet", "load_tuning", "start_weights", "tune", "tuning_set", "weights_to_toml"]
+__all__ = ["FORMAT", "TuneResult", "TuningSet", "load_tuning", "loss_and_grad", "loss_only", "start_weights", "tune", "tuning_set", "weights_to_toml"]
 
 FORMAT = "jaxmpc-tune-1"
 # Per row k (the weights after k steps): scalars, then the parameters themselves.
@@ -122,7 +122,7 @@ def tuning_set(config: TuneConfig, which: str = "train") -> TuningSet:
 
 @functools.partial(jax.jit, static_argnames=("config", "spec"))
 def loss_and_grad(params: TuneParams, free: TuneParams, scenario, config, spec: LossSpec):
-    """``((loss, terms), gradient)`` of :func:`~jaxmpc._tuning_loss.batch_loss` (one compiled program per set-up)."""
+    """``((loss, terms), gradient)`` of :func:`~jaxmpc.tuning_loss`, jitted: the tuner's own compiled gradient."""
     return jax.value_and_grad(batch_loss, has_aux=True)(params, free, scenario, config, spec)
 
 

@@ -83,7 +83,7 @@ def test_load_rejects_bad_files(tmp_path):
         jaxmpc.load_problem(_write(tmp_path / "f.npz", **dict(good, dt=-good["dt"])))
     # Object arrays would need unpickling: refused.
     np.savez(tmp_path / "d.npz", **dict(good, extra=np.array([{"a": 1}], dtype=object)))
-    with pytest.raises(ValueError, match="cannot read problem file|pickle"):
+    with pytest.raises(ValueError, match="key .extra. holds Python objects"):
         jaxmpc.load_problem(tmp_path / "d.npz")
     with pytest.raises(ValueError, match="cannot read"):
         jaxmpc.load_problem(tmp_path / "missing.npz")

@@ -537,3 +537,7 @@ def test_truth_state_constructor():
     assert state.q.shape == (4,) and state.p.dtype == jnp.float64
     ints = truth_state([0, 0, 1], [0, 0, 0], [0, 0, 0], [0, 0, 0])
     assert all(jnp.issubdtype(x.dtype, jnp.floating) for x in ints)
+    with pytest.raises(ValueError, match="p must have shape"):
+        truth_state([0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0])
+    with pytest.raises(ValueError, match="v must be finite"):
+        truth_state([0, 0, 1], [0, 0, 0], [np.nan, 0, 0], [0, 0, 0])
