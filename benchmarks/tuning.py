@@ -1,7 +1,7 @@
 """Tuning benchmark: the cost of a closed-loop gradient, and a tuning run from a poor start.
 
-    python benchmarks/tuning.py                 # both parts; writes the `tuning` section of RESULTS.md
-    python benchmarks/tuning.py --only cost     # one part (no RESULTS.md section)
+    python benchmarks/tuning.py                 # every part; each writes its own section of RESULTS.md
+    python benchmarks/tuning.py --only cost     # one part
 
 * **cost** — the batch loss (2 s trot at 1 m/s, 8 rollouts with pushes of
   10–30 N s, float64, solver tolerance 1e-6, `jax.checkpoint` per phase):
@@ -224,32 +224,29 @@ def part_push_recovery() -> list[str]:
     return lines
 
 
+PARTS = {"cost": part_cost, "poor_start": part_poor_start, "push_recovery": part_push_recovery}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", choices=("cost", "poor_start", "push_recovery"), default=None)
+    ap.add_argument("--only", choices=tuple(PARTS), action="append", default=None,
+                    help="run only these parts (repeatable); each writes its own section")
     args = ap.parse_args()
     import jax
 
     jax.config.update("jax_enable_x64", True)
     from benchmarks import _machine
 
-    started = time.strftime("%Y-%m-%d %H:%M %Z")
-    parts = []
-    if args.only in (None, "cost"):
-        parts += part_cost() + [""]
-    if args.only in (None, "poor_start"):
-        parts += part_poor_start() + [""]
-    if args.only in (None, "push_recovery"):
-        parts += part_push_recovery() + [""]
-    if args.only:
-        print("\n".join(parts))
-        return 0
-    info = _machine.machine_info()
-    lines = ["# Tuning: gradients through the closed loop", "",
-             f"Written by `{info['script']}` on {started}, commit `{info['git_commit']}` (git describe --always "
-             "--dirty). Do not edit by hand.", "", _machine.machine_table(info), ""] + parts
-    _machine.write_section(ROOT / "benchmarks" / "RESULTS.md", "tuning", "\n".join(lines))
-    _machine.write_section(ROOT / "docs" / "tuning.md", "tuning_results", "\n".join(parts))
+    for name in args.only or PARTS:
+        started = time.strftime("%Y-%m-%d %H:%M %Z")
+        part = PARTS[name]()
+        info = _machine.machine_info()
+        head = [f"Written by `{info['script']}` on {started}, commit `{info['git_commit']}` (git describe --always "
+                "--dirty). Do not edit by hand.", ""]
+        machine = ["", "<details><summary>machine</summary>", "", _machine.machine_table(info), "", "</details>"]
+        _machine.write_section(ROOT / "benchmarks" / "RESULTS.md", f"tuning_{name}",
+                               "\n".join([part[0], ""] + head + part[1:] + machine))
+        _machine.write_section(ROOT / "docs" / "tuning.md", f"tuning_{name}", "\n".join(part))
     return 0
 
 
