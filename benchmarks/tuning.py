@@ -237,10 +237,10 @@ def main() -> int:
     jax.config.update("jax_enable_x64", True)
     from benchmarks import _machine
 
+    info = _machine.machine_info()  # the commit before any part writes its output into the tree
     for name in args.only or PARTS:
         started = time.strftime("%Y-%m-%d %H:%M %Z")
         part = PARTS[name]()
-        info = _machine.machine_info()
         head = [f"Written by `{info['script']}` on {started}, commit `{info['git_commit']}` (git describe --always "
                 "--dirty). Do not edit by hand.", ""]
         machine = ["", "<details><summary>machine</summary>", "", _machine.machine_table(info), "", "</details>"]

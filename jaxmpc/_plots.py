@@ -21,10 +21,10 @@ from typing import Mapping, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from matplotlib.animation import FuncAnimation, PillowWriter
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from jaxmpc._files import atomic_write
 from jaxmpc._params import Params
 from jaxmpc._rotations import quat_to_rot, rot_to_euler
 
@@ -309,50 +309,80 @@ def animate_rollout(rollout, path, *, index=None, params: Params | None = None, 
         fps = speed / max(step, 1e-3)
     elif not (isinstance(fps, (int, float)) and np.isfinite(fps) and fps > 0):
         raise ValueError(f"fps must be a positive number or None, got {fps!r}")
-    playback = fps * (float(np.median(np.diff(times))) if len(times) > 1 else 1.0 / fps)
+    frame_ms = max(int(round(1000.0 / fps)), 20)  # GIF frame durations are whole milliseconds (≥ 20 plays everywhere)
+    playback = (float(np.median(np.diff(times))) if len(times) > 1 else 1.0 / fps) / (frame_ms / 1000.0)
     rotations = _as_numpy(_rotation_matrices, [log.states.q[n, k] for n, k in frames])
 
     import mpl_toolkits.mplot3d  # noqa: F401  (registers the 3d projection)
 
     fig = _figure(figsize=(6, 4.5))
     ax = fig.add_subplot(projection="3d")
+    # The artists are made once and moved every frame (clearing and redrawing the 3-D
+    # axes per frame took most of a quick-start run).
+    _, edges = _box_edges(np.zeros(3), np.eye(3), length, width, body_height)
+    box = [ax.plot([], [], [], color="k", lw=1.2)[0] for _ in edges]
+    legs = [ax.plot([], [], [], color=_LEG_COLORS[j], lw=2)[0] for j in range(4)]
+    feet = [ax.plot([], [], [], "o", color=_LEG_COLORS[j], ms=3)[0] for j in range(4)]
+    arrows = [ax.plot([], [], [], color="m", lw=1.5)[0] for _ in range(4)]
+    # The camera follows the body: axes fixed in a frame that moves with its horizontal
+    # position (fixed limits also keep the ticks from being recomputed every frame).
+    span = 0.7
+    ax.set_xlim(-span, span)
+    ax.set_ylim(-span, span)
+    ax.set_zlim(0.0, 2 * span * 0.75)
+    ax.set_box_aspect((1, 1, 0.75))
+    ax.set_xlabel("x − x_body (m)")
+    ax.set_ylabel("y − y_body (m)")
+    ax.set_zlabel("z (m)")
+    ax.locator_params(nbins=4)  # few ticks: no overlapping labels on the small 3-D axes
+    pace = "real time" if abs(playback - 1.0) < 0.05 else f"{playback:.2g}× real time"
+    title = ax.set_title("")
+
+    def segment(line, a, b):
+        line.set_data_3d([a[0], b[0]], [a[1], b[1]], [a[2], b[2]])
 
     def draw(i):
         n, k = frames[i]
-        ax.cla()
         p = np.asarray(log.states.p[n, k])
+        centre = np.array([p[0], p[1], 0.0])
+        p = p - centre
         R = rotations[i]
-        world, edges = _box_edges(p, R, length, width, body_height)
-        for a, b in edges:
-            ax.plot(*zip(world[a], world[b]), color="k", lw=1.2)
+        world, _ = _box_edges(p, R, length, width, body_height)
+        for line, (a, b) in zip(box, edges):
+            segment(line, world[a], world[b])
         hips = p[None, :] + hips_b @ R.T
         contact = np.asarray(log.contact[n], dtype=bool)
-        feet = np.asarray(log.footholds[n])
+        foot = np.asarray(log.footholds[n]) - centre[None, :]
         forces = np.asarray(log.forces[n, k])
         for j in range(4):
             if contact[j]:
-                ax.plot(*zip(hips[j], feet[j]), color=_LEG_COLORS[j], lw=2)
-                ax.scatter(*feet[j], color=_LEG_COLORS[j], s=15)
-                f = forces[j] * force_scale
-                ax.quiver(*feet[j], *f, color="m", lw=1.5, arrow_length_ratio=0.2)
+                segment(legs[j], hips[j], foot[j])
+                legs[j].set_linestyle("-")
+                feet[j].set_data_3d([foot[j][0]], [foot[j][1]], [foot[j][2]])
+                segment(arrows[j], foot[j], foot[j] + forces[j] * force_scale)
             else:
-                ax.plot(*zip(hips[j], hips[j] - np.array([0.0, 0.0, 0.2])), color=_LEG_COLORS[j], lw=1, ls=":")
-        span = 0.7
-        ax.set_xlim(p[0] - span, p[0] + span)
-        ax.set_ylim(p[1] - span, p[1] + span)
-        ax.set_zlim(0.0, 2 * span * 0.75)
-        ax.set_box_aspect((1, 1, 0.75))
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
-        ax.set_zlabel("z (m)")
-        ax.locator_params(nbins=4)  # few ticks: no overlapping labels on the small 3-D axes
-        pace = "real time" if abs(playback - 1.0) < 0.05 else f"{playback:.2g}× real time"
-        ax.set_title(f"t = {times[i]:.2f} s ({pace})")
+                segment(legs[j], hips[j], hips[j] - np.array([0.0, 0.0, 0.2]))
+                legs[j].set_linestyle(":")
+                feet[j].set_data_3d([], [], [])
+                arrows[j].set_data_3d([], [], [])
+        title.set_text(f"t = {times[i]:.2f} s ({pace})")
         return ()
 
-    anim = FuncAnimation(fig, draw, frames=len(frames), blit=False, cache_frame_data=False)
-    anim.save(path, writer=PillowWriter(fps=fps), dpi=dpi)
-    return os.fspath(path)
+    # One draw per frame straight into Pillow (matplotlib's FuncAnimation + PillowWriter draws
+    # every frame twice); the GIF is written to a temporary name and renamed.
+    from PIL import Image
+
+    fig.set_dpi(dpi)
+    images = []
+    for i in range(len(frames)):
+        draw(i)
+        fig.canvas.draw()
+        images.append(Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3]).convert(
+            "P", palette=Image.Palette.ADAPTIVE))
+    path = os.fspath(path)
+    atomic_write(path, lambda fh: images[0].save(fh, format="GIF", save_all=True, append_images=images[1:],
+                                                 duration=frame_ms, loop=0))
+    return path
 
 
 # ---------------------------------------------------------------------------
