@@ -30,19 +30,22 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmpc._params import Weights
+from jaxmpc._experiments import resolve_config
+from jaxmpc._scenario import normalise_scenario, standing_start
 from jaxmpc._files import atomic_write, check_run_folder, package_version, source_commit
 from jaxmpc._sweep_draws import load_weights, loop_config, scenarios
 from jaxmpc._tuning_config import TuneConfig, load_tune_config, tune_config_to_toml
 from jaxmpc._validation import check_choice
-from jaxmpc._tuning_loss import (LossSpec, TuneParams, batch_loss, loss_config, params_from_weights,
+from jaxmpc._tuning_loss import (LossSpec, TuneParams, batch_loss, loss_config, params_from_weights, scale_period,
                                  weights_from_params)
 
-__all__ = ["FORMAT", "TuneResult", "TuningSet", "load_tuning", "loss_and_grad", "loss_only", "start_weights", "tune", "tuning_set", "weights_to_toml"]
+__all__ = ["FORMAT", "TuneResult", "TuningSet", "load_tuning", "loss_and_grad", "loss_only", "start_weights", "tune",
+           "tuning_set", "weights_to_toml"]
 
 FORMAT = "jaxmpc-tune-1"
 # Per row k (the weights after k steps): scalars, then the parameters themselves.
 _HISTORY = ("train_loss", "validation_loss", "validation_survived", "grad_norm", "train_failures", "train_fallen",
-            "step_s", "log_q", "log_r")
+            "step_s", "log_q", "log_r", "log_period")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,6 +59,8 @@ class TuneResult:
         history: per step (0 = the start), arrays of :data:`_HISTORY` names;
             validation entries are NaN where it was not evaluated.
         wall_s: wall time of this call; compile_s: of its first step.
+        period_scale: the gait period's scale factor at ``best_step`` (1.0
+            unless ``tune_period``).
     """
 
     weights: Weights
@@ -64,6 +69,7 @@ class TuneResult:
     history: dict
     wall_s: float
     compile_s: float
+    period_scale: float = 1.0
 
 
 def start_weights(config: TuneConfig) -> Weights:
@@ -90,11 +96,23 @@ def _optimizer(config: TuneConfig):
     return {"adam": optax.adam, "sgd": optax.sgd, "adamw": optax.adamw}[config.optimizer](config.learning_rate)
 
 
-def _solver_loop(sweep, tolerance: float):
+def _solver_loop(sweep, tolerance: float, period_range: tuple[float, float] | None = None):
     loop = loss_config(loop_config(sweep))
     solver = dataclasses.replace(loop.solver, tol_violation=tolerance, tol_stationarity=tolerance,
                                  tol_complementarity=tolerance)
-    return dataclasses.replace(loop, solver=solver, checkpoint=True)
+    loop = dataclasses.replace(loop, solver=solver, checkpoint=True)
+    if period_range is not None:
+        # Sized for the whole range: the phases to reach the duration at the shortest
+        # period, the sub-steps (≤ LoopConfig.substep) at the longest.
+        sizes = []
+        for factor in period_range:
+            base = normalise_scenario(standing_start(sweep.gait, sweep.speed))
+            scaled = base._replace(gait=scale_period(jax.tree_util.tree_map(np.asarray, base.gait), np.log(factor)))
+            open_loop = dataclasses.replace(loop, n_iterations=None, n_substeps=None)
+            sizes.append(resolve_config(open_loop, jax.tree_util.tree_map(np.asarray, scaled)))
+        loop = dataclasses.replace(loop, n_iterations=max(c.n_iterations for c in sizes),
+                                   n_substeps=max(c.n_substeps for c in sizes))
+    return loop
 
 
 class TuningSet(NamedTuple):
@@ -114,10 +132,11 @@ def tuning_set(config: TuneConfig, which: str = "train") -> TuningSet:
     """
     check_choice("which", which, ("train", "validation"))
     start = start_weights(config)
-    params, free = params_from_weights(start, tie_feet=config.tie_feet)
+    params, free = params_from_weights(start, tie_feet=config.tie_feet, period=config.tune_period)
     sweep = getattr(config, which)
+    loop = _solver_loop(sweep, config.tolerance, config.period_range if config.tune_period else None)
     return TuningSet(params=params, free=free, scenario=scenarios(sweep, np.arange(sweep.samples), start),
-                     config=_solver_loop(sweep, config.tolerance), spec=config.loss)
+                     config=loop, spec=config.loss)
 
 
 @functools.partial(jax.jit, static_argnames=("config", "spec"))
@@ -138,6 +157,8 @@ def _flat(tree) -> list[np.ndarray]:
 
 def _save_checkpoint(out, step, params, opt_state, history) -> None:
     arrays = {"step": np.asarray(step), "log_q": np.asarray(params.log_q), "log_r": np.asarray(params.log_r)}
+    if params.log_period is not None:
+        arrays["log_period"] = np.asarray(params.log_period)
     arrays.update({f"opt_{i}": a for i, a in enumerate(_flat(opt_state))})
     arrays.update({f"history.{k}": np.asarray(v, np.float64) for k, v in history.items()})
     atomic_write(os.path.join(out, "checkpoint.npz"), lambda fh: np.savez(fh, **arrays))
@@ -146,7 +167,8 @@ def _save_checkpoint(out, step, params, opt_state, history) -> None:
 def _load_checkpoint(out, params, opt_state):
     with np.load(os.path.join(out, "checkpoint.npz"), allow_pickle=False) as d:
         step = int(d["step"])
-        new = TuneParams(log_q=jnp.asarray(d["log_q"]), log_r=jnp.asarray(d["log_r"]))
+        new = TuneParams(log_q=jnp.asarray(d["log_q"]), log_r=jnp.asarray(d["log_r"]),
+                         log_period=jnp.asarray(d["log_period"]) if "log_period" in d.files else None)
         leaves, treedef = jax.tree_util.tree_flatten(opt_state)
         restored = [jnp.asarray(d[f"opt_{i}"], dtype=jnp.asarray(x).dtype) for i, x in enumerate(leaves)]
         history = {k: list(d[f"history.{k}"]) for k in _HISTORY}
@@ -218,6 +240,7 @@ def tune(config: TuneConfig, out: str | os.PathLike | None = None, *, resume: bo
         v_loss, v_surv = validate(params) if evaluate else (np.nan, np.nan)
         history["log_q"].append(np.asarray(params.log_q))
         history["log_r"].append(np.asarray(params.log_r))
+        history["log_period"].append(np.asarray(0.0 if params.log_period is None else params.log_period))
         history["train_loss"].append(loss)
         history["validation_loss"].append(v_loss)
         history["validation_survived"].append(v_surv)
@@ -229,6 +252,8 @@ def tune(config: TuneConfig, out: str | os.PathLike | None = None, *, resume: bo
         if k < config.steps:
             updates, opt_state = optimizer.update(grad, opt_state, params)
             params = jax.tree_util.tree_map(lambda p, u: p + u, params, updates)
+            if params.log_period is not None:  # projected: the period scale stays in its range
+                params = params._replace(log_period=jnp.clip(params.log_period, *np.log(config.period_range)))
             step = k + 1
         history["step_s"].append(time.perf_counter() - t0)
         compile_s = history["step_s"][-1] if compile_s is None else compile_s  # this call's first: compiles
@@ -256,7 +281,8 @@ def _result(config, start, free, history, wall, compile_s) -> TuneResult:
     w = weights_from_params(TuneParams(log_q=jnp.asarray(h["log_q"][best]), log_r=jnp.asarray(h["log_r"][best])),
                             free)
     w = Weights(Q=np.asarray(w.Q), R=np.asarray(w.R))
-    return TuneResult(weights=w, start=start, best_step=best, history=h, wall_s=wall, compile_s=compile_s)
+    return TuneResult(weights=w, start=start, best_step=best, history=h, wall_s=wall, compile_s=compile_s,
+                      period_scale=float(np.exp(h["log_period"][best])))
 
 
 def load_tuning(out: str | os.PathLike) -> dict:

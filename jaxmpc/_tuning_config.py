@@ -73,6 +73,10 @@ class TuneConfig:
             entry 1.0) or the path of a weights file (``.toml``/``.npz``).
             Zero entries stay zero.
         tie_feet: one set of six R entries for the four feet.
+        tune_period: also tune the gait period (a scale factor on every time of
+            the gait: Remark 3's gait timing with the duty factors kept).
+        period_range: the scale factor stays in ``[low, high]`` (the loop is
+            sized for both ends: enough phases, sub-steps ≤ 1 ms).
         steps: optimiser steps.  learning_rate: of the log-weights (> 0).
         optimizer: one of :data:`OPTIMIZERS` (optax).
         tolerance: the solver's three tolerances during tuning.
@@ -88,6 +92,8 @@ class TuneConfig:
     yaw_rate: float = 0.0
     start: str = "table1"
     tie_feet: bool = False
+    tune_period: bool = False
+    period_range: tuple[float, float] = (0.7, 1.4)
     steps: int = 40
     learning_rate: float = 0.1
     optimizer: str = "adam"
@@ -105,6 +111,15 @@ class TuneConfig:
             raise ValueError(f"tune.start must be one of {STARTS} or a weights file path, got {self.start!r}")
         if not isinstance(self.tie_feet, bool):
             raise ValueError(f"tune.tie_feet must be true or false, got {self.tie_feet!r}")
+        if not isinstance(self.tune_period, bool):
+            raise ValueError(f"tune.tune_period must be true or false, got {self.tune_period!r}")
+        pr = self.period_range
+        if not (isinstance(pr, (tuple, list)) and len(pr) == 2):
+            raise ValueError(f"tune.period_range must be [low, high], got {pr!r}")
+        low, high = (_finite("tune.period_range", v, 0.2, 5.0) for v in pr)
+        if not low <= 1.0 <= high:
+            raise ValueError(f"tune.period_range must contain 1 (the gait as defined): low ≤ 1 ≤ high, got {list(pr)}")
+        object.__setattr__(self, "period_range", (low, high))
         check_int("tune.steps", self.steps, low=1, high=100_000)
         lr = _finite("tune.learning_rate", self.learning_rate, 0.0, 100.0)
         if lr <= 0:
@@ -138,7 +153,8 @@ def _finite(key, value, low, high) -> float:
     return v
 
 
-_TUNE_KEYS = ("gait", "speed", "yaw_rate", "start", "tie_feet", "steps", "learning_rate", "optimizer", "tolerance",
+_TUNE_KEYS = ("gait", "speed", "yaw_rate", "start", "tie_feet", "tune_period", "period_range", "steps", "learning_rate",
+              "optimizer", "tolerance",
               "validate_every")
 
 
@@ -200,7 +216,9 @@ def tune_config_to_toml(c: TuneConfig) -> str:
     """The TOML text of ``c`` (read back by :func:`load_tune_config` to an equal config)."""
     q = lambda s: '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'  # noqa: E731
     lines = ["[tune]", f"gait = {q(c.gait)}", f"speed = {float(c.speed)!r}", f"yaw_rate = {float(c.yaw_rate)!r}",
-             f"start = {q(c.start)}", f"tie_feet = {'true' if c.tie_feet else 'false'}", f"steps = {c.steps}",
+             f"start = {q(c.start)}", f"tie_feet = {'true' if c.tie_feet else 'false'}",
+             f"tune_period = {'true' if c.tune_period else 'false'}",
+             f"period_range = [{float(c.period_range[0])!r}, {float(c.period_range[1])!r}]", f"steps = {c.steps}",
              f"learning_rate = {float(c.learning_rate)!r}", f"optimizer = {q(c.optimizer)}",
              f"tolerance = {float(c.tolerance)!r}", f"validate_every = {c.validate_every}", "", "[loss]"]
     lines += [f"{f.name} = {float(getattr(c.loss, f.name))!r}" for f in dataclasses.fields(LossSpec)]

@@ -36,7 +36,8 @@ from jaxmpc._rotations import quat_to_rot, rot_to_euler
 from jaxmpc._scenario import LoopConfig, PhaseRecord, Scenario
 from jaxmpc._validation import check_type
 
-__all__ = ["LossSpec", "TuneParams", "batch_loss", "params_from_weights", "tuning_record", "weights_from_params"]
+__all__ = ["LossSpec", "TuneParams", "batch_loss", "params_from_weights", "scale_period", "tuning_record",
+           "weights_from_params"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,15 +75,30 @@ class LossSpec:
 
 
 class TuneParams(NamedTuple):
-    """What the tuner optimises: logs of the diagonal weights of eq. (15).
+    """What the tuner optimises: logs of the diagonal weights of eq. (15), optionally of the gait period.
 
     Attributes:
         log_q: (12,) ``log Q`` (the terminal weight follows Q, SPEC §6).
         log_r: (24,) ``log R``, or (6,) when the four feet share one set.
+        log_period: ``None``, or () the log of the gait period's scale factor
+            (0: the gait as defined).  The period enters the problem only
+            through the division times (Remark 3): every phase start and
+            duration, the period and the stance durations scale together, so
+            the duty factors and the phase structure stay as they are.
     """
 
     log_q: jnp.ndarray
     log_r: jnp.ndarray
+    log_period: jnp.ndarray | None = None
+
+
+def scale_period(table, log_period):
+    """The :class:`~jaxmpc.GaitTable` (batched or not) with every time scaled by ``exp(log_period)``."""
+    if log_period is None:
+        return table
+    k = jnp.exp(log_period)
+    return table._replace(start=table.start * k, duration=table.duration * k, period=table.period * k,
+                          stance=table.stance * k)
 
 
 def weights_from_params(params: TuneParams, free: TuneParams | None = None) -> Weights:
@@ -92,17 +108,19 @@ def weights_from_params(params: TuneParams, free: TuneParams | None = None) -> W
     are zero (Table I's zero weights on the horizontal position stay zero).
     """
     Q, R = jnp.exp(params.log_q), jnp.exp(params.log_r)
-    if free is not None:
+    if free is not None:  # (free.log_period, when present, is True: nothing to mask)
         Q, R = jnp.where(free.log_q, Q, 0.0), jnp.where(free.log_r, R, 0.0)
     if R.shape[-1] == 6:
         R = jnp.tile(R, 4)
     return Weights(Q=Q, R=R, QT=None)
 
 
-def params_from_weights(weights: Weights, tie_feet: bool = False) -> tuple[TuneParams, TuneParams]:
+def params_from_weights(weights: Weights, tie_feet: bool = False,
+                        period: bool = False) -> tuple[TuneParams, TuneParams]:
     """``(params, free)``: logs of the positive entries of ``weights`` and which they are (zeros stay zero).
 
     ``tie_feet``: one set of six R entries for the four feet (they must be equal in ``weights``).
+    ``period``: also tune the gait period (``log_period`` starts at 0).
     """
     Q, R = np.asarray(weights.Q, np.float64), np.asarray(weights.R, np.float64)
     if weights.QT is not None and not np.array_equal(np.asarray(weights.QT), Q):
@@ -119,7 +137,10 @@ def params_from_weights(weights: Weights, tie_feet: bool = False) -> tuple[TuneP
         raise ValueError("start weights: nothing to tune (every entry is zero)")
     logs = TuneParams(log_q=jnp.asarray(np.log(np.where(Q > 0, Q, 1.0))),
                       log_r=jnp.asarray(np.log(np.where(R > 0, R, 1.0))))
-    return logs, TuneParams(log_q=jnp.asarray(free.log_q), log_r=jnp.asarray(free.log_r))
+    if period:
+        logs = logs._replace(log_period=jnp.zeros(()))
+    return logs, TuneParams(log_q=jnp.asarray(free.log_q), log_r=jnp.asarray(free.log_r),
+                            log_period=jnp.asarray(True) if period else None)
 
 
 def tuning_record(record: PhaseRecord):
@@ -189,7 +210,8 @@ def batch_loss(params: TuneParams, free: TuneParams, scenario: Scenario, config:
     weights = weights_from_params(params, free)
     B = scenario.state.p.shape[0]
     batched = Weights(Q=jnp.broadcast_to(weights.Q, (B, 12)), R=jnp.broadcast_to(weights.R, (B, 24)), QT=None)
-    rollout = closed_loop_batch(scenario._replace(weights=batched), config, chunk)
+    scenario = scenario._replace(weights=batched, gait=scale_period(scenario.gait, params.log_period))
+    rollout = closed_loop_batch(scenario, config, chunk)
     terms = loss_terms(rollout, scenario, config, spec)
     return jnp.mean(combine(terms, spec)), terms
 

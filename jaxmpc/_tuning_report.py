@@ -87,6 +87,7 @@ def write_tuning_report(out: str, config, result) -> str:
         "train_failures_total": int(np.sum(h["train_failures"])),
         "step_s_median": float(np.median(h["step_s"][1:])) if h["step_s"].size > 1 else float(h["step_s"][0]),
         "first_step_s": float(h["step_s"][0]),
+        "period_scale": result.period_scale,
         "weights": {"Q": np.asarray(result.weights.Q).tolist(), "R": np.asarray(result.weights.R).tolist()},
         "start_weights": {"Q": np.asarray(result.start.Q).tolist(), "R": np.asarray(result.start.R).tolist()},
     }
@@ -103,13 +104,16 @@ def write_tuning_report(out: str, config, result) -> str:
         f"| training loss | {h['train_loss'][0]:.4g} | {h['train_loss'][result.best_step]:.4g} |",
         f"| validation loss | {val[0]:.4g} | {val[result.best_step]:.4g} |",
         f"| validation survived | {100 * h['validation_survived'][0]:.0f} % | "
-        f"{100 * h['validation_survived'][result.best_step]:.0f} % |", "",
-        f"Solves that did not converge in training (zero gradient, counted): {summary['train_failures_total']}. "
-        f"Wall time per step: {summary['step_s_median']:.2f} s median (the first, compiling: "
-        f"{summary['first_step_s']:.1f} s).", "",
-        "![loss](loss.png)", "", "![weights](weights.png)", "",
-        "The tuned weights are in `weights.toml` (`jaxmpc run --weights weights.toml`); the start in "
-        "`weights_start.toml`.", "", "## Q", ""]
+        f"{100 * h['validation_survived'][result.best_step]:.0f} % |"]
+    if config.tune_period:
+        lines.append(f"| gait period scale | 1 | {result.period_scale:.4g} (range {list(config.period_range)}) |")
+    lines += ["",
+              f"Solves that did not converge in training (zero gradient, counted): {summary['train_failures_total']}. "
+              f"Wall time per step: {summary['step_s_median']:.2f} s median (the first, compiling: "
+              f"{summary['first_step_s']:.1f} s).", "",
+              "![loss](loss.png)", "", "![weights](weights.png)", "",
+              "The tuned weights are in `weights.toml` (`jaxmpc run --weights weights.toml`); the start in "
+              "`weights_start.toml`.", "", "## Q", ""]
     lines += _table(_Q_NAMES, result.start.Q, result.weights.Q)
     lines += ["", "## R", ""]
     lines += _table(_R_NAMES, result.start.R, result.weights.R)

@@ -89,6 +89,33 @@ def test_gradient_of_a_batch_with_a_fall_and_failed_solves_is_finite():
     assert any(np.any(g != 0) for g in leaves)
 
 
+def test_gait_period_gradient_matches_central_differences():
+    """Remark 3's gait timing: the period's scale factor, through every time of the gait.
+
+    Unpushed rollouts of 1.9 s (no phase start at the end of the run): the loss
+    is smooth in the period there.  A push is applied at the first phase start
+    after its time and a fall freezes the state, so with pushes the loss jumps
+    where a phase start crosses a push time or a fall moves a sub-step; the
+    gradient is that of the piece.  Measured relative error 4e-8.
+    """
+    from jaxmpc._sweep_config import PushSpec
+
+    config = dataclasses.replace(SMALL, start="table1", tune_period=True,
+                                 train=dataclasses.replace(SMALL.train, duration=1.9, push=PushSpec()))
+    params, free, train, loop, spec = _tuning.tuning_set(config)
+    assert float(params.log_period) == 0.0 and loop.n_iterations >= 11  # sized for the shortest period
+    (_, terms), grad = _tuning.loss_and_grad(params, free, train, loop, spec)
+    assert not np.any(np.asarray(terms.fallen))
+
+    def f(x):
+        return float(_tuning.loss_only(params._replace(log_period=params.log_period + x), free, train, loop,
+                                       spec)[0])
+
+    h = 1e-4
+    fd = (f(h) - f(-h)) / (2 * h)
+    assert abs(float(grad.log_period) - fd) <= GRAD_RTOL * abs(fd), (float(grad.log_period), fd)
+
+
 @pytest.fixture(scope="module")
 def tuned(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("tune") / "run")
@@ -148,6 +175,8 @@ def test_toml_round_trip():
     ("[train.push]\nforce = 3", "unknown key train.push.force"),
     ("[loss]\nroll = -1", "loss.roll must be ≥ 0"),
     ("[loss]\nangle_scale = 0", "loss.angle_scale must be > 0"),
+    ("[tune]\nperiod_range = [1.1, 1.4]", "tune.period_range must contain 1"),
+    ("[tune]\ntune_period = 1", "tune.tune_period must be true or false"),
     ("[losses]\nroll = 1", "unknown section [losses]"),
 ])
 def test_bad_configs_name_the_key(text, message):
