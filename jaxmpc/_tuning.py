@@ -36,8 +36,8 @@ from jaxmpc._files import atomic_write, check_run_folder, package_version, sourc
 from jaxmpc._sweep_draws import load_weights, loop_config, scenarios
 from jaxmpc._tuning_config import TuneConfig, load_tune_config, tune_config_to_toml
 from jaxmpc._validation import check_choice
-from jaxmpc._tuning_loss import (LossSpec, TuneParams, batch_loss, loss_config, params_from_weights, scale_period,
-                                 weights_from_params)
+from jaxmpc._tuning_loss import (LossSpec, TuneParams, batch_loss, loss_config, params_from_weights, scale_duty,
+                                 scale_period, weights_from_params)
 
 __all__ = ["FORMAT", "TuneResult", "TuningSet", "load_tuning", "loss_and_grad", "loss_only", "start_weights", "tune",
            "tuning_set", "weights_to_toml"]
@@ -45,7 +45,7 @@ __all__ = ["FORMAT", "TuneResult", "TuningSet", "load_tuning", "loss_and_grad", 
 FORMAT = "jaxmpc-tune-1"
 # Per row k (the weights after k steps): scalars, then the parameters themselves.
 _HISTORY = ("train_loss", "validation_loss", "validation_survived", "grad_norm", "train_failures", "train_fallen",
-            "step_s", "log_q", "log_r", "log_period")
+            "step_s", "log_q", "log_r", "log_period", "log_duty")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,8 +59,8 @@ class TuneResult:
         history: per step (0 = the start), arrays of :data:`_HISTORY` names;
             validation entries are NaN where it was not evaluated.
         wall_s: wall time of this call; compile_s: of its first step.
-        period_scale: the gait period's scale factor at ``best_step`` (1.0
-            unless ``tune_period``).
+        period_scale, duty_scale: the gait period's and the stance durations'
+            scale factors at ``best_step`` (1.0 unless tuned).
     """
 
     weights: Weights
@@ -70,6 +70,7 @@ class TuneResult:
     wall_s: float
     compile_s: float
     period_scale: float = 1.0
+    duty_scale: float = 1.0
 
 
 def start_weights(config: TuneConfig) -> Weights:
@@ -96,20 +97,24 @@ def _optimizer(config: TuneConfig):
     return {"adam": optax.adam, "sgd": optax.sgd, "adamw": optax.adamw}[config.optimizer](config.learning_rate)
 
 
-def _solver_loop(sweep, tolerance: float, period_range: tuple[float, float] | None = None):
+def _solver_loop(sweep, tolerance: float, period_range: tuple[float, float] | None = None,
+                 duty_range: tuple[float, float] | None = None):
     loop = loss_config(loop_config(sweep))
     solver = dataclasses.replace(loop.solver, tol_violation=tolerance, tol_stationarity=tolerance,
                                  tol_complementarity=tolerance)
     loop = dataclasses.replace(loop, solver=solver, checkpoint=True)
-    if period_range is not None:
+    if period_range is not None or duty_range is not None:
         # Sized for the whole range: the phases to reach the duration at the shortest
-        # period, the sub-steps (≤ LoopConfig.substep) at the longest.
+        # phases, the sub-steps (≤ LoopConfig.substep) at the longest.
         sizes = []
-        for factor in period_range:
-            base = normalise_scenario(standing_start(sweep.gait, sweep.speed))
-            scaled = base._replace(gait=scale_period(jax.tree_util.tree_map(np.asarray, base.gait), np.log(factor)))
-            open_loop = dataclasses.replace(loop, n_iterations=None, n_substeps=None)
-            sizes.append(resolve_config(open_loop, jax.tree_util.tree_map(np.asarray, scaled)))
+        for p_factor in period_range or (1.0,):
+            for d_factor in duty_range or (1.0,):
+                base = normalise_scenario(standing_start(sweep.gait, sweep.speed))
+                table = jax.tree_util.tree_map(np.asarray, base.gait)
+                table = scale_period(scale_duty(table, np.log(d_factor)), np.log(p_factor))
+                scaled = jax.tree_util.tree_map(np.asarray, base._replace(gait=table))
+                open_loop = dataclasses.replace(loop, n_iterations=None, n_substeps=None)
+                sizes.append(resolve_config(open_loop, scaled))
         loop = dataclasses.replace(loop, n_iterations=max(c.n_iterations for c in sizes),
                                    n_substeps=max(c.n_substeps for c in sizes))
     return loop
@@ -132,9 +137,11 @@ def tuning_set(config: TuneConfig, which: str = "train") -> TuningSet:
     """
     check_choice("which", which, ("train", "validation"))
     start = start_weights(config)
-    params, free = params_from_weights(start, tie_feet=config.tie_feet, period=config.tune_period)
+    params, free = params_from_weights(start, tie_feet=config.tie_feet, period=config.tune_period,
+                                       duty=config.tune_duty)
     sweep = getattr(config, which)
-    loop = _solver_loop(sweep, config.tolerance, config.period_range if config.tune_period else None)
+    loop = _solver_loop(sweep, config.tolerance, config.period_range if config.tune_period else None,
+                        config.duty_range if config.tune_duty else None)
     return TuningSet(params=params, free=free, scenario=scenarios(sweep, np.arange(sweep.samples), start),
                      config=loop, spec=config.loss)
 
@@ -157,8 +164,9 @@ def _flat(tree) -> list[np.ndarray]:
 
 def _save_checkpoint(out, step, params, opt_state, history) -> None:
     arrays = {"step": np.asarray(step), "log_q": np.asarray(params.log_q), "log_r": np.asarray(params.log_r)}
-    if params.log_period is not None:
-        arrays["log_period"] = np.asarray(params.log_period)
+    for name in ("log_period", "log_duty"):
+        if getattr(params, name) is not None:
+            arrays[name] = np.asarray(getattr(params, name))
     arrays.update({f"opt_{i}": a for i, a in enumerate(_flat(opt_state))})
     arrays.update({f"history.{k}": np.asarray(v, np.float64) for k, v in history.items()})
     atomic_write(os.path.join(out, "checkpoint.npz"), lambda fh: np.savez(fh, **arrays))
@@ -168,7 +176,8 @@ def _load_checkpoint(out, params, opt_state):
     with np.load(os.path.join(out, "checkpoint.npz"), allow_pickle=False) as d:
         step = int(d["step"])
         new = TuneParams(log_q=jnp.asarray(d["log_q"]), log_r=jnp.asarray(d["log_r"]),
-                         log_period=jnp.asarray(d["log_period"]) if "log_period" in d.files else None)
+                         log_period=jnp.asarray(d["log_period"]) if "log_period" in d.files else None,
+                         log_duty=jnp.asarray(d["log_duty"]) if "log_duty" in d.files else None)
         leaves, treedef = jax.tree_util.tree_flatten(opt_state)
         restored = [jnp.asarray(d[f"opt_{i}"], dtype=jnp.asarray(x).dtype) for i, x in enumerate(leaves)]
         history = {k: list(d[f"history.{k}"]) for k in _HISTORY}
@@ -241,6 +250,7 @@ def tune(config: TuneConfig, out: str | os.PathLike | None = None, *, resume: bo
         history["log_q"].append(np.asarray(params.log_q))
         history["log_r"].append(np.asarray(params.log_r))
         history["log_period"].append(np.asarray(0.0 if params.log_period is None else params.log_period))
+        history["log_duty"].append(np.asarray(0.0 if params.log_duty is None else params.log_duty))
         history["train_loss"].append(loss)
         history["validation_loss"].append(v_loss)
         history["validation_survived"].append(v_surv)
@@ -252,8 +262,10 @@ def tune(config: TuneConfig, out: str | os.PathLike | None = None, *, resume: bo
         if k < config.steps:
             updates, opt_state = optimizer.update(grad, opt_state, params)
             params = jax.tree_util.tree_map(lambda p, u: p + u, params, updates)
-            if params.log_period is not None:  # projected: the period scale stays in its range
+            if params.log_period is not None:  # projected: the timing scales stay in their ranges
                 params = params._replace(log_period=jnp.clip(params.log_period, *np.log(config.period_range)))
+            if params.log_duty is not None:
+                params = params._replace(log_duty=jnp.clip(params.log_duty, *np.log(config.duty_range)))
             step = k + 1
         history["step_s"].append(time.perf_counter() - t0)
         compile_s = history["step_s"][-1] if compile_s is None else compile_s  # this call's first: compiles
@@ -282,7 +294,7 @@ def _result(config, start, free, history, wall, compile_s) -> TuneResult:
                             free)
     w = Weights(Q=np.asarray(w.Q), R=np.asarray(w.R))
     return TuneResult(weights=w, start=start, best_step=best, history=h, wall_s=wall, compile_s=compile_s,
-                      period_scale=float(np.exp(h["log_period"][best])))
+                      period_scale=float(np.exp(h["log_period"][best])), duty_scale=float(np.exp(h["log_duty"][best])))
 
 
 def load_tuning(out: str | os.PathLike) -> dict:

@@ -77,6 +77,13 @@ class TuneConfig:
             the gait: Remark 3's gait timing with the duty factors kept).
         period_range: the scale factor stays in ``[low, high]`` (the loop is
             sized for both ends: enough phases, sub-steps ≤ 1 ms).
+        tune_duty: also tune the duty factors (one scale factor on every
+            stance duration at the same period); only for gaits whose cycle
+            starts at a touchdown and where no lift-off coincides with a
+            touchdown (flying_trot, bound_flight): elsewhere moving a lift-off
+            adds phases, a change of structure rather than of a number.
+        duty_range: its scale factor stays in ``[low, high]``, where the phase
+            order of the gait must hold.
         steps: optimiser steps.  learning_rate: of the log-weights (> 0).
         optimizer: one of :data:`OPTIMIZERS` (optax).
         tolerance: the solver's three tolerances during tuning.
@@ -94,6 +101,8 @@ class TuneConfig:
     tie_feet: bool = False
     tune_period: bool = False
     period_range: tuple[float, float] = (0.7, 1.4)
+    tune_duty: bool = False
+    duty_range: tuple[float, float] = (0.8, 1.2)
     steps: int = 40
     learning_rate: float = 0.1
     optimizer: str = "adam"
@@ -120,6 +129,17 @@ class TuneConfig:
         if not low <= 1.0 <= high:
             raise ValueError(f"tune.period_range must contain 1 (the gait as defined): low ≤ 1 ≤ high, got {list(pr)}")
         object.__setattr__(self, "period_range", (low, high))
+        if not isinstance(self.tune_duty, bool):
+            raise ValueError(f"tune.tune_duty must be true or false, got {self.tune_duty!r}")
+        dr = self.duty_range
+        if not (isinstance(dr, (tuple, list)) and len(dr) == 2):
+            raise ValueError(f"tune.duty_range must be [low, high], got {dr!r}")
+        low, high = (_finite("tune.duty_range", v, 0.2, 5.0) for v in dr)
+        if not low <= 1.0 <= high:
+            raise ValueError(f"tune.duty_range must contain 1 (the gait as defined): low ≤ 1 ≤ high, got {list(dr)}")
+        object.__setattr__(self, "duty_range", (low, high))
+        if self.tune_duty:
+            _check_duty(self.gait, (low, high))
         check_int("tune.steps", self.steps, low=1, high=100_000)
         lr = _finite("tune.learning_rate", self.learning_rate, 0.0, 100.0)
         if lr <= 0:
@@ -144,6 +164,29 @@ class TuneConfig:
                 raise ValueError(f"{name}.samples must be ≤ 4096 (one batch per step), got {s.samples}")
 
 
+def _check_duty(gait: str, duty_range) -> None:
+    """The duty factors of ``gait`` can move over ``duty_range`` without changing its phases (else ValueError)."""
+    import jax
+    import numpy as np
+
+    from jaxmpc._gaits import gait_table
+    from jaxmpc._tuning_loss import lift_off_shift, scale_duty
+
+    table = jax.tree_util.tree_map(np.asarray, gait_table(gait))
+    n = int(table.n_phases)
+    lift = np.asarray(lift_off_shift(table))[:n] > 0
+    touch = np.asarray(table.touchdown)[:n].any(axis=-1)
+    if n < 2 or lift[0] or np.any(lift & touch):
+        raise ValueError(f"tune.tune_duty: in the {gait} gait a lift-off coincides with a touchdown (or starts the "
+                         "cycle), so a duty factor change adds phases; tune the period, or pick a gait such as "
+                         "flying_trot or bound_flight")
+    for factor in duty_range:
+        d = np.asarray(scale_duty(table, np.log(factor)).duration)[:n]
+        if np.any(d <= 1e-6):
+            raise ValueError(f"tune.duty_range: at {factor:g} the {gait} gait's phase order changes (a phase of "
+                             "zero length); narrow the range")
+
+
 def _finite(key, value, low, high) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ValueError(f"{key} must be a number, got {value!r}")
@@ -153,8 +196,8 @@ def _finite(key, value, low, high) -> float:
     return v
 
 
-_TUNE_KEYS = ("gait", "speed", "yaw_rate", "start", "tie_feet", "tune_period", "period_range", "steps", "learning_rate",
-              "optimizer", "tolerance",
+_TUNE_KEYS = ("gait", "speed", "yaw_rate", "start", "tie_feet", "tune_period", "period_range", "tune_duty",
+              "duty_range", "steps", "learning_rate", "optimizer", "tolerance",
               "validate_every")
 
 
@@ -218,7 +261,9 @@ def tune_config_to_toml(c: TuneConfig) -> str:
     lines = ["[tune]", f"gait = {q(c.gait)}", f"speed = {float(c.speed)!r}", f"yaw_rate = {float(c.yaw_rate)!r}",
              f"start = {q(c.start)}", f"tie_feet = {'true' if c.tie_feet else 'false'}",
              f"tune_period = {'true' if c.tune_period else 'false'}",
-             f"period_range = [{float(c.period_range[0])!r}, {float(c.period_range[1])!r}]", f"steps = {c.steps}",
+             f"period_range = [{float(c.period_range[0])!r}, {float(c.period_range[1])!r}]",
+             f"tune_duty = {'true' if c.tune_duty else 'false'}",
+             f"duty_range = [{float(c.duty_range[0])!r}, {float(c.duty_range[1])!r}]", f"steps = {c.steps}",
              f"learning_rate = {float(c.learning_rate)!r}", f"optimizer = {q(c.optimizer)}",
              f"tolerance = {float(c.tolerance)!r}", f"validate_every = {c.validate_every}", "", "[loss]"]
     lines += [f"{f.name} = {float(getattr(c.loss, f.name))!r}" for f in dataclasses.fields(LossSpec)]

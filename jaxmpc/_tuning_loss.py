@@ -36,8 +36,8 @@ from jaxmpc._rotations import quat_to_rot, rot_to_euler
 from jaxmpc._scenario import LoopConfig, PhaseRecord, Scenario
 from jaxmpc._validation import check_type
 
-__all__ = ["LossSpec", "TuneParams", "batch_loss", "params_from_weights", "scale_period", "tuning_record",
-           "weights_from_params"]
+__all__ = ["LossSpec", "TuneParams", "batch_loss", "lift_off_shift", "params_from_weights", "scale_duty",
+           "scale_period", "tuning_record", "weights_from_params"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,11 +85,14 @@ class TuneParams(NamedTuple):
             through the division times (Remark 3): every phase start and
             duration, the period and the stance durations scale together, so
             the duty factors and the phase structure stay as they are.
+        log_duty: ``None``, or () the log of a scale factor on every stance
+            duration at a fixed period (the duty factors; :func:`scale_duty`).
     """
 
     log_q: jnp.ndarray
     log_r: jnp.ndarray
     log_period: jnp.ndarray | None = None
+    log_duty: jnp.ndarray | None = None
 
 
 def scale_period(table, log_period):
@@ -99,6 +102,41 @@ def scale_period(table, log_period):
     k = jnp.exp(log_period)
     return table._replace(start=table.start * k, duration=table.duration * k, period=table.period * k,
                           stance=table.stance * k)
+
+
+def lift_off_shift(table):
+    """Per phase row: the stance duration of the feet that lift off at its start (0 where none does), s.
+
+    A row starts with a lift-off where a foot in stance in the previous phase
+    (cyclically) is not in stance in this one.
+    """
+    contact = jnp.asarray(table.contact)
+    k = jnp.broadcast_to(jnp.arange(contact.shape[-2]), contact.shape[:-1])  # same rank as n: no rank promotion
+    n = jnp.asarray(table.n_phases)[..., None]
+    prev = jnp.where(k == 0, n - 1, k - 1)
+    before = jnp.take_along_axis(contact, jnp.broadcast_to(prev[..., None], contact.shape), axis=-2)
+    lifting = before & ~contact & (k < n)[..., None]
+    return jnp.max(jnp.where(lifting, jnp.asarray(table.stance)[..., None, :], 0.0), axis=-1)
+
+
+def scale_duty(table, log_duty):
+    """The table with every stance duration scaled by ``exp(log_duty)`` at the same period (duty factors).
+
+    Touchdowns keep their times (offsets are fractions of the period); each
+    lift-off moves with its foot's stance, so every phase start moves by
+    ``(exp(log_duty) − 1)·T_S`` of the feet lifting off there.  Valid while the
+    event order holds (:func:`~jaxmpc._tuning_config` checks its range).
+    """
+    if log_duty is None:
+        return table
+    k = jnp.exp(log_duty)
+    start = table.start + lift_off_shift(table) * (k - 1.0)
+    n = jnp.asarray(table.n_phases)[..., None]
+    idx = jnp.broadcast_to(jnp.arange(start.shape[-1]), start.shape)
+    after = jnp.concatenate([start[..., 1:], jnp.zeros_like(start[..., :1])], axis=-1)
+    end = jnp.where(idx == n - 1, jnp.asarray(table.period)[..., None], after)
+    duration = jnp.where(idx < n, end - start, 0.0)
+    return table._replace(start=jnp.where(idx < n, start, 0.0), duration=duration, stance=table.stance * k)
 
 
 def weights_from_params(params: TuneParams, free: TuneParams | None = None) -> Weights:
@@ -115,12 +153,12 @@ def weights_from_params(params: TuneParams, free: TuneParams | None = None) -> W
     return Weights(Q=Q, R=R, QT=None)
 
 
-def params_from_weights(weights: Weights, tie_feet: bool = False,
-                        period: bool = False) -> tuple[TuneParams, TuneParams]:
+def params_from_weights(weights: Weights, tie_feet: bool = False, period: bool = False,
+                        duty: bool = False) -> tuple[TuneParams, TuneParams]:
     """``(params, free)``: logs of the positive entries of ``weights`` and which they are (zeros stay zero).
 
     ``tie_feet``: one set of six R entries for the four feet (they must be equal in ``weights``).
-    ``period``: also tune the gait period (``log_period`` starts at 0).
+    ``period``, ``duty``: also tune the gait period, the duty factors (their logs start at 0).
     """
     Q, R = np.asarray(weights.Q, np.float64), np.asarray(weights.R, np.float64)
     if weights.QT is not None and not np.array_equal(np.asarray(weights.QT), Q):
@@ -139,8 +177,11 @@ def params_from_weights(weights: Weights, tie_feet: bool = False,
                       log_r=jnp.asarray(np.log(np.where(R > 0, R, 1.0))))
     if period:
         logs = logs._replace(log_period=jnp.zeros(()))
+    if duty:
+        logs = logs._replace(log_duty=jnp.zeros(()))
     return logs, TuneParams(log_q=jnp.asarray(free.log_q), log_r=jnp.asarray(free.log_r),
-                            log_period=jnp.asarray(True) if period else None)
+                            log_period=jnp.asarray(True) if period else None,
+                            log_duty=jnp.asarray(True) if duty else None)
 
 
 def tuning_record(record: PhaseRecord):
@@ -210,7 +251,8 @@ def batch_loss(params: TuneParams, free: TuneParams, scenario: Scenario, config:
     weights = weights_from_params(params, free)
     B = scenario.state.p.shape[0]
     batched = Weights(Q=jnp.broadcast_to(weights.Q, (B, 12)), R=jnp.broadcast_to(weights.R, (B, 24)), QT=None)
-    scenario = scenario._replace(weights=batched, gait=scale_period(scenario.gait, params.log_period))
+    gait = scale_period(scale_duty(scenario.gait, params.log_duty), params.log_period)
+    scenario = scenario._replace(weights=batched, gait=gait)
     rollout = closed_loop_batch(scenario, config, chunk)
     terms = loss_terms(rollout, scenario, config, spec)
     return jnp.mean(combine(terms, spec)), terms

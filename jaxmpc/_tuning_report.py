@@ -87,7 +87,7 @@ def write_tuning_report(out: str, config, result) -> str:
         "train_failures_total": int(np.sum(h["train_failures"])),
         "step_s_median": float(np.median(h["step_s"][1:])) if h["step_s"].size > 1 else float(h["step_s"][0]),
         "first_step_s": float(h["step_s"][0]),
-        "period_scale": result.period_scale,
+        "period_scale": result.period_scale, "duty_scale": result.duty_scale,
         "weights": {"Q": np.asarray(result.weights.Q).tolist(), "R": np.asarray(result.weights.R).tolist()},
         "start_weights": {"Q": np.asarray(result.start.Q).tolist(), "R": np.asarray(result.start.R).tolist()},
     }
@@ -107,6 +107,9 @@ def write_tuning_report(out: str, config, result) -> str:
         f"{100 * h['validation_survived'][result.best_step]:.0f} % |"]
     if config.tune_period:
         lines.append(f"| gait period scale | 1 | {result.period_scale:.4g} (range {list(config.period_range)}) |")
+    if config.tune_duty:
+        lines.append(f"| stance duration scale (duty) | 1 | {result.duty_scale:.4g} "
+                     f"(range {list(config.duty_range)}) |")
     lines += ["",
               f"Solves that did not converge in training (zero gradient, counted): {summary['train_failures_total']}. "
               f"Wall time per step: {summary['step_s_median']:.2f} s median (the first, compiling: "

@@ -89,31 +89,43 @@ def test_gradient_of_a_batch_with_a_fall_and_failed_solves_is_finite():
     assert any(np.any(g != 0) for g in leaves)
 
 
-def test_gait_period_gradient_matches_central_differences():
-    """Remark 3's gait timing: the period's scale factor, through every time of the gait.
+def test_gait_timing_gradient_matches_central_differences():
+    """Remark 3's gait timing: the period's and the stance durations' scale factors, through every gait time.
 
-    Unpushed rollouts of 1.9 s (no phase start at the end of the run): the loss
-    is smooth in the period there.  A push is applied at the first phase start
-    after its time and a fall freezes the state, so with pushes the loss jumps
-    where a phase start crosses a push time or a fall moves a sub-step; the
-    gradient is that of the piece.  Measured relative error 4e-8.
+    The flying trot (its lift-offs and touchdowns are apart, so its duty
+    factor moves without adding phases), unpushed rollouts of 1.9 s (no phase
+    start at the end of the run): the loss is smooth in the timing there.  A
+    push is applied at the first phase start after its time and a fall
+    freezes the state, so with pushes the loss jumps where a phase start
+    crosses a push time or a fall moves a sub-step; the gradient is that of
+    the piece.  Measured relative errors 5e-8 (period) and 3e-8 (duty).
     """
     from jaxmpc._sweep_config import PushSpec
 
-    config = dataclasses.replace(SMALL, start="table1", tune_period=True,
+    config = dataclasses.replace(SMALL, gait="flying_trot", start="table1", tune_period=True, tune_duty=True,
                                  train=dataclasses.replace(SMALL.train, duration=1.9, push=PushSpec()))
     params, free, train, loop, spec = _tuning.tuning_set(config)
-    assert float(params.log_period) == 0.0 and loop.n_iterations >= 11  # sized for the shortest period
+    assert float(params.log_period) == 0.0 and float(params.log_duty) == 0.0
     (_, terms), grad = _tuning.loss_and_grad(params, free, train, loop, spec)
-    assert not np.any(np.asarray(terms.fallen))
-
-    def f(x):
-        return float(_tuning.loss_only(params._replace(log_period=params.log_period + x), free, train, loop,
-                                       spec)[0])
+    assert not np.any(np.asarray(terms.fallen)) and int(np.sum(np.asarray(terms.failures))) == 0
 
     h = 1e-4
-    fd = (f(h) - f(-h)) / (2 * h)
-    assert abs(float(grad.log_period) - fd) <= GRAD_RTOL * abs(fd), (float(grad.log_period), fd)
+    for name in ("log_period", "log_duty"):
+        def f(x):
+            shifted = params._replace(**{name: getattr(params, name) + x})
+            return float(_tuning.loss_only(shifted, free, train, loop, spec)[0])
+
+        fd = (f(h) - f(-h)) / (2 * h)
+        g = float(getattr(grad, name))
+        assert abs(g - fd) <= GRAD_RTOL * abs(fd), (name, g, fd)
+
+
+def test_duty_factor_only_where_it_keeps_the_phases():
+    with pytest.raises(ValueError, match="in the trot gait a lift-off coincides with a touchdown"):
+        TuneConfig(gait="trot", tune_duty=True)
+    with pytest.raises(ValueError, match="tune.duty_range: at 3 the flying_trot gait's phase order changes"):
+        TuneConfig(gait="flying_trot", tune_duty=True, duty_range=(0.8, 3.0))
+    assert TuneConfig(gait="bound_flight", tune_duty=True).tune_duty
 
 
 @pytest.fixture(scope="module")
