@@ -120,26 +120,12 @@ class TuneConfig:
             raise ValueError(f"tune.start must be one of {STARTS} or a weights file path, got {self.start!r}")
         if not isinstance(self.tie_feet, bool):
             raise ValueError(f"tune.tie_feet must be true or false, got {self.tie_feet!r}")
-        if not isinstance(self.tune_period, bool):
-            raise ValueError(f"tune.tune_period must be true or false, got {self.tune_period!r}")
-        pr = self.period_range
-        if not (isinstance(pr, (tuple, list)) and len(pr) == 2):
-            raise ValueError(f"tune.period_range must be [low, high], got {pr!r}")
-        low, high = (_finite("tune.period_range", v, 0.2, 5.0) for v in pr)
-        if not low <= 1.0 <= high:
-            raise ValueError(f"tune.period_range must contain 1 (the gait as defined): low ≤ 1 ≤ high, got {list(pr)}")
-        object.__setattr__(self, "period_range", (low, high))
-        if not isinstance(self.tune_duty, bool):
-            raise ValueError(f"tune.tune_duty must be true or false, got {self.tune_duty!r}")
-        dr = self.duty_range
-        if not (isinstance(dr, (tuple, list)) and len(dr) == 2):
-            raise ValueError(f"tune.duty_range must be [low, high], got {dr!r}")
-        low, high = (_finite("tune.duty_range", v, 0.2, 5.0) for v in dr)
-        if not low <= 1.0 <= high:
-            raise ValueError(f"tune.duty_range must contain 1 (the gait as defined): low ≤ 1 ≤ high, got {list(dr)}")
-        object.__setattr__(self, "duty_range", (low, high))
+        for flag, rng in (("tune_period", "period_range"), ("tune_duty", "duty_range")):
+            if not isinstance(getattr(self, flag), bool):
+                raise ValueError(f"tune.{flag} must be true or false, got {getattr(self, flag)!r}")
+            object.__setattr__(self, rng, _scale_range(f"tune.{rng}", getattr(self, rng)))
         if self.tune_duty:
-            _check_duty(self.gait, (low, high))
+            _check_duty(self.gait, self.duty_range)
         check_int("tune.steps", self.steps, low=1, high=100_000)
         lr = _finite("tune.learning_rate", self.learning_rate, 0.0, 100.0)
         if lr <= 0:
@@ -162,6 +148,16 @@ class TuneConfig:
                 object.__setattr__(self, name, dataclasses.replace(s, chunk=s.samples))
             if s.samples > 4096:
                 raise ValueError(f"{name}.samples must be ≤ 4096 (one batch per step), got {s.samples}")
+
+
+def _scale_range(key: str, value) -> tuple[float, float]:
+    """``[low, high]`` of a timing scale factor: finite, in [0.2, 5], containing 1 (the gait as defined)."""
+    if not (isinstance(value, (tuple, list)) and len(value) == 2):
+        raise ValueError(f"{key} must be [low, high], got {value!r}")
+    low, high = (_finite(key, v, 0.2, 5.0) for v in value)
+    if not low <= 1.0 <= high:
+        raise ValueError(f"{key} must contain 1 (the gait as defined): low ≤ 1 ≤ high, got {list(value)}")
+    return low, high
 
 
 def _check_duty(gait: str, duty_range) -> None:
