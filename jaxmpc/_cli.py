@@ -201,19 +201,21 @@ def _run_folder(out: str) -> None:
 class _stage:
     """A line per stage of a command, with its wall time: ``  label ... done in 2.1 s``."""
 
-    def __init__(self, label: str):
-        self.label = label
+    def __init__(self, label: str, bar: bool = False):
+        self.label, self.bar = label, bar  # bar: a progress bar (on stderr) comes between the two halves
 
     def __enter__(self):
         import time
 
         self.start = time.perf_counter()
-        print(f"  {self.label} ...", end="", flush=True)
+        print(f"  {self.label} ...", end="\n" if self.bar else "", flush=True)
 
     def __exit__(self, kind, value, tb):
         import time
 
-        print(f" {'done' if kind is None else 'stopped'} in {time.perf_counter() - self.start:.1f} s", flush=True)
+        head = f"  {self.label}:" if self.bar else ""
+        print(f"{head} {'done' if kind is None else 'stopped'} in {time.perf_counter() - self.start:.1f} s",
+              flush=True)
         return False
 
 
@@ -291,8 +293,8 @@ def _cmd_run(args) -> int:
                         angular_rate=args.angular_rate)
     print(f"jaxmpc run: {gait.name} at {args.speed} m/s, yaw rate {args.yaw_rate} rad/s, {args.duration} s, "
           f"{args.lever_arm} lever arm, ω measured as {args.angular_rate} rates", flush=True)
-    with _stage("compiling and simulating (compiled programs are cached for the next run)"):
-        rollout = simulate(scenario, config)
+    with _stage("compiling and simulating (compiled programs are cached for the next run)", bar=True):
+        rollout = simulate(scenario, config, progress=sys.stderr.isatty())
     with _stage(f"timing each of the {int(rollout.stats.solves)} solves again, alone"):
         rollout = rollout._replace(solve_seconds=time_solves(scenario, rollout, config))
     s = json_ready(summary(rollout))

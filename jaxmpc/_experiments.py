@@ -21,8 +21,8 @@ import numpy as np
 from jaxmpc._batching import batch_chunk
 from jaxmpc._gaits import GaitTable, horizon
 from jaxmpc._layout import required_sizes
-from jaxmpc._loop import build_phase_problem, closed_loop, closed_loop_batch, initial_guess, shift_plan, \
-    stages_in_first_phase
+from jaxmpc._loop import build_phase_problem, closed_loop, closed_loop_batch, finish_loop, initial_guess, run_phases, \
+    shift_plan, stages_in_first_phase, start_loop
 from jaxmpc._params import Params, Weights
 from jaxmpc._problem import build_problem_traced
 from jaxmpc._scenario import TIME_TOL, LoopConfig, PhaseRecord, Rollout, Scenario, normalise_scenario, \
@@ -148,7 +148,33 @@ def _run_timed(fn, scenario, config, timing):
     return out._replace(wall_seconds=wall)
 
 
-def simulate(scenario: Scenario, config: LoopConfig = LoopConfig(), *, timing: str = "none") -> Rollout:
+_start_loop_jit = jax.jit(start_loop, static_argnames=("config",))
+_run_phases_jit = jax.jit(run_phases, static_argnames=("config", "length"))
+# Phases per compiled call when simulate shows progress: a few seconds of robot time each.
+_PROGRESS_PHASES = 8
+
+
+def _simulate_with_progress(scenario: Scenario, config: LoopConfig) -> Rollout:
+    """The loop in host-side pieces of ``_PROGRESS_PHASES`` phases, with a progress bar and ETA (same rollout)."""
+    from tqdm import tqdm
+
+    n = config.n_iterations
+    length = min(_PROGRESS_PHASES, n)
+    carry = _start_loop_jit(scenario, config=config)
+    pieces = []
+    with tqdm(total=n, unit="phase", desc="simulating", dynamic_ncols=True, leave=False) as bar:
+        done = 0
+        while done < n:  # the last piece may run past n: phases after the end change nothing, and are cut
+            carry, out = _run_phases_jit(carry, scenario, config=config, length=length)
+            pieces.append(jax.tree_util.tree_map(np.asarray, out))
+            done += length
+            bar.update(min(length, n - bar.n))
+    log, saved = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:n], *pieces)
+    return finish_loop(carry, scenario, log, saved)
+
+
+def simulate(scenario: Scenario, config: LoopConfig = LoopConfig(), *, timing: str = "none",
+             progress: bool = False) -> Rollout:
     """Run one closed-loop rollout (validated and compiled; see :func:`closed_loop`).
 
     Args:
@@ -159,14 +185,23 @@ def simulate(scenario: Scenario, config: LoopConfig = LoopConfig(), *, timing: s
             ``"per_solve"``: afterwards re-run every solve alone and record
             its wall time in ``Rollout.solve_seconds`` (:func:`time_solves`;
             needs ``log="full"`` with ``log_plans=True``).
+        progress: show a progress bar with the ETA: the loop then runs in
+            host-side pieces of a few phases (the same rollout; one more
+            compiled program).
 
     Raises:
         ValueError: before anything is compiled, for an unknown gait, bad
             shapes, non-positive durations, a NaN state or bad options.
     """
     check_choice("timing", timing, _TIMINGS)
+    check_type("progress", progress, bool)
     scenario, config = prepare(scenario, config, batched=False)
-    out = _run_timed(closed_loop_jit, scenario, config, "none" if timing == "per_solve" else timing)
+    if progress and timing == "total":
+        raise ValueError("timing='total' times the whole compiled loop: not with progress=True")
+    if progress:
+        out = _simulate_with_progress(scenario, config)
+    else:
+        out = _run_timed(closed_loop_jit, scenario, config, "none" if timing == "per_solve" else timing)
     if timing == "per_solve":
         out = out._replace(solve_seconds=time_solves(scenario, out, config))
     return out

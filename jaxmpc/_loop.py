@@ -59,8 +59,8 @@ from jaxmpc._simulator import TruthState, apply_push, measure, simulate_division
 from jaxmpc._solver import solve
 from jaxmpc._solver_types import Guess, Solution, Status
 
-__all__ = ["PhaseSolve", "build_phase_problem", "closed_loop", "closed_loop_batch", "initial_guess", "interp",
-           "reference_plan", "shift_plan", "stages_in_first_phase"]
+__all__ = ["PhaseSolve", "build_phase_problem", "closed_loop", "closed_loop_batch", "finish_loop", "initial_guess",
+           "interp", "reference_plan", "run_phases", "shift_plan", "stages_in_first_phase", "start_loop"]
 
 Array = jax.Array
 
@@ -411,14 +411,31 @@ def closed_loop(scenario: Scenario, config: LoopConfig) -> Rollout:
     """
     if not config.resolved:
         raise ValueError("closed_loop needs a resolved LoopConfig (see resolve_config)")
-    carry = _initial_carry(scenario, config)
+    carry, (log, saved) = run_phases(start_loop(scenario, config), scenario, config, config.n_iterations)
+    return finish_loop(carry, scenario, log, saved)
 
+
+def start_loop(scenario: Scenario, config: LoopConfig):
+    """The loop's state before its first phase (see :func:`run_phases`)."""
+    return _initial_carry(scenario, config)
+
+
+def run_phases(carry, scenario: Scenario, config: LoopConfig, length: int):
+    """``length`` phases of the closed loop from ``carry``: ``(carry, (log, saved))`` of those phases.
+
+    :func:`closed_loop` is ``start_loop``, then ``run_phases`` of ``n_iterations``,
+    then :func:`finish_loop`; running the phases in pieces gives the same
+    rollout (phases after the end of the run change nothing).
+    """
     def body(c, _):
         c, record = _phase_step(c, scenario, config)
         return c, _outputs(record, config)
 
-    carry, (log, saved) = lax.scan(jax.checkpoint(body) if config.checkpoint else body, carry, None,
-                                   length=config.n_iterations)
+    return lax.scan(jax.checkpoint(body) if config.checkpoint else body, carry, None, length=length)
+
+
+def finish_loop(carry, scenario: Scenario, log, saved) -> Rollout:
+    """The :class:`Rollout` of a loop state and its stacked phase outputs."""
     return Rollout(stats=carry.stats, final=carry.state, initial=_initial_truth(scenario), log=log, saved=saved)
 
 

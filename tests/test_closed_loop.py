@@ -390,3 +390,15 @@ def test_command_schedule_interpolation():
 def test_bad_inputs_raise(make, message):
     with pytest.raises(ValueError, match=message):
         make()
+
+
+def test_progress_runs_the_same_loop_in_pieces(trot, capsys):
+    """``simulate(..., progress=True)`` runs the phases in host-side pieces with a bar: the same rollout, exactly."""
+    pieces = simulate(_scenario(1.0), CONFIG, progress=True)
+    assert "simulating" in capsys.readouterr().err  # tqdm's bar
+    ours, theirs = jax.tree_util.tree_leaves(pieces), jax.tree_util.tree_leaves(trot)
+    assert len(ours) == len(theirs)
+    for a, b in zip(ours, theirs):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="progress"):
+        simulate(standing_start("trot", 1.0), CONFIG, progress="yes")
