@@ -223,12 +223,15 @@ def _applied_pushes(rollout, pushes) -> list[dict]:
     """Each ``--push`` with the phase start at which it was applied (``None``: never, it came too late)."""
     import numpy as np
 
+    from jaxmpc._scenario import TIME_TOL
+
     times = np.asarray(rollout.log.time)
-    kicked = np.any(np.asarray(rollout.log.push) != 0, axis=-1) & np.asarray(rollout.log.running)
+    running = np.asarray(rollout.log.running)
     out = []
-    for t, j in pushes:
-        later = np.flatnonzero((times >= t - 1e-9) & kicked)
-        out.append({"time": t, "impulse": j, "applied_at": float(times[later[0]]) if later.size else None})
+    for t, j in pushes:  # the loop applies a push at the first phase start at or after its time
+        later = np.flatnonzero(times >= t - TIME_TOL)
+        applied = later.size and running[later[0]]
+        out.append({"time": t, "impulse": j, "applied_at": float(times[later[0]]) if applied else None})
     return out
 
 
@@ -279,13 +282,13 @@ def _cmd_run(args) -> int:
             raise ValueError(f"--push {t}:{','.join(map(str, j))}: time and impulse must be finite")
         if not 0.0 <= t < args.duration:
             raise ValueError(f"--push at {t} s: must be in [0, --duration {args.duration}) s, or it is never applied")
-    _run_folder(args.out)
     from jaxmpc._sweep_draws import load_weights
 
     try:
         weights = load_weights(args.weights)
     except ValueError as err:
         raise ValueError(f"--weights: {err}") from None
+    _run_folder(args.out)  # last: it removes this command's older files from the folder
     scenario = standing_start(gait, args.speed, yaw_rate=args.yaw_rate, weights=weights,
                               pushes=make_pushes([t for t, _ in pushes], [j for _, j in pushes]) if pushes else None)
     scenario = scenario._replace(model=dataclasses.replace(scenario.model, arm_lag=LEVER_ARMS[args.lever_arm]))
@@ -354,6 +357,8 @@ def _config_and_folder(args, what: str, name: str, load, override: str):
         raise ValueError(f"give a {what} CONFIG file with --out DIR, or --resume DIR")
     if args.config is not None and args.out is None:
         raise ValueError("--out is required with a CONFIG file")
+    if args.resume is not None and args.out is not None:
+        raise ValueError("--resume DIR continues DIR: not with --out")
     out = args.out if args.resume is None else args.resume
     config = load(args.config if args.config is not None else os.path.join(out, name))
     value = getattr(args, override)
@@ -467,6 +472,10 @@ def _cmd_tune(args) -> int:
           f"survived {h['validation_survived'][0]:.0%} → {h['validation_survived'][result.best_step]:.0%}; "
           f"{result.wall_s:.1f} s this run")
     print(f"wrote {os.path.join(out, 'weights.toml')} and {os.path.join(out, 'report.md')}")
+    if config.tune_period or config.tune_duty:
+        print(f"jaxmpc tune: note: the tuned gait timing (period ×{result.period_scale:.4g}, stance ×"
+              f"{result.duty_scale:.4g}) is in summary.json; weights.toml holds Q and R only, and jaxmpc run "
+              "uses the gait as defined")
     return 0
 
 
@@ -499,7 +508,8 @@ def _exit_on_interrupt(command: str) -> None:
 
     Python sees a KeyboardInterrupt only when XLA hands control back (a compile
     can take tens of seconds), so the signal handler itself exits.  Every file
-    a command writes is written atomically: what is on disk stays whole.  Not
+    a command writes (figures included) is written atomically: what is on disk
+    stays whole.  Not
     for a ``sweep --processes N`` parent, which stops its workers on the
     KeyboardInterrupt (it only waits on them, so that comes at once).
     """
@@ -547,6 +557,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         print(f"jaxmpc {args.command}: error: {err}", file=sys.stderr)
         return 2
+    except FloatingPointError as err:  # the work ran and failed (e.g. a tuning loss that is not finite)
+        print(f"jaxmpc {args.command}: failed: {err}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"jaxmpc {args.command}: interrupted", file=sys.stderr)
         return 130

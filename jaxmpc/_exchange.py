@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import zipfile
+import zlib
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
@@ -66,7 +67,7 @@ def _read_npz(path: str) -> dict[str, np.ndarray]:
                         raise ValueError(f"{what}: key {key!r} holds Python objects; jaxmpc reads only numbers, "
                                          "booleans and strings") from None
                     raise ValueError(f"{what}: key {key!r} cannot be read ({err})") from None
-                except (OSError, EOFError, zipfile.BadZipFile) as err:
+                except (OSError, EOFError, zipfile.BadZipFile, zlib.error, NotImplementedError) as err:
                     raise ValueError(f"{what} is damaged: key {key!r} cannot be read ({err})") from None
     return arrays
 

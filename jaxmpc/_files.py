@@ -6,7 +6,7 @@ import os
 import subprocess
 import tempfile
 
-__all__ = ["atomic_write", "check_run_folder", "package_version", "read_toml", "source_commit"]
+__all__ = ["atomic_write", "check_run_folder", "package_version", "read_toml", "save_figure", "source_commit"]
 
 
 def atomic_write(path: str, write) -> None:
@@ -16,6 +16,9 @@ def atomic_write(path: str, write) -> None:
     """
     folder = os.path.dirname(os.path.abspath(path))
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.splitext(path)[1])
+    mask = os.umask(0)
+    os.umask(mask)
+    os.fchmod(fd, 0o666 & ~mask)  # as open() would make it (mkstemp makes it owner-only)
     try:
         with os.fdopen(fd, "wb") as fh:
             write(fh)
@@ -74,7 +77,17 @@ def check_run_folder(out: str, config, name: str, load, *, resume: bool) -> bool
         if load(path) != config:
             raise ValueError(f"--resume {out}: its {name} differs from the configuration given")
         return False
-    if os.path.exists(out) and (not os.path.isdir(out) or os.listdir(out)):
-        raise ValueError(f"--out {out}: exists and is not an empty folder (use --resume {out} to continue it)")
-    os.makedirs(out, exist_ok=True)
+    try:
+        if os.path.exists(out) and (not os.path.isdir(out) or os.listdir(out)):
+            raise ValueError(f"--out {out}: exists and is not an empty folder (use --resume {out} to continue it)")
+        os.makedirs(out, exist_ok=True)
+    except OSError as err:
+        raise ValueError(f"--out {out}: cannot use it ({err.strerror or err})") from None
     return True
+
+
+def save_figure(fig, path, dpi: float) -> None:
+    """``fig.savefig`` through :func:`atomic_write` (format from the extension): a kill never leaves half an image."""
+    path = os.fspath(path)
+    fmt = os.path.splitext(path)[1].lstrip(".").lower() or "png"
+    atomic_write(path, lambda fh: fig.savefig(fh, format=fmt, dpi=dpi))

@@ -24,7 +24,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from jaxmpc._files import atomic_write
+from jaxmpc._files import atomic_write, save_figure
 from jaxmpc._params import Params
 from jaxmpc._rotations import quat_to_rot, rot_to_euler
 
@@ -171,7 +171,7 @@ def plot_states(rollout, path, *, index=None, params: Params | None = None, titl
             ax.axvline(float(r.stats.fall_time), color="r", lw=1.0)
     if title:
         fig.suptitle(title)
-    fig.savefig(path, dpi=_DPI)
+    save_figure(fig, path, _DPI)
     return os.fspath(path)
 
 
@@ -247,7 +247,7 @@ def plot_footfalls(rollouts, path, *, labels: Sequence[str] | None = None, param
         ax.set_title(label)
         ax.grid(True, lw=_GRID_LW)
         ax.legend(fontsize=7, loc="upper right")
-    fig.savefig(path, dpi=_DPI)
+    save_figure(fig, path, _DPI)
     return os.fspath(path)
 
 
@@ -419,7 +419,7 @@ def plot_series(series, top, bottom, path, *, title: str, reference=None) -> str
         ax.grid(True, lw=_GRID_LW)
         ax.legend(fontsize=8)
     fig.suptitle(title)
-    fig.savefig(path, dpi=_DPI)
+    save_figure(fig, path, _DPI)
     return os.fspath(path)
 
 
@@ -445,7 +445,7 @@ def plot_case_footsteps(touchdowns, path, *, gaits: Sequence[str], cases: Sequen
             ax.set_aspect("equal", adjustable="datalim")
             ax.grid(True, lw=_GRID_LW)
     fig.suptitle("footholds relative to the CoM at touchdown (heading frame, m), Table III cases")
-    fig.savefig(path, dpi=_DPI)
+    save_figure(fig, path, _DPI)
     return os.fspath(path)
 
 
@@ -473,5 +473,5 @@ def plot_case_times(results, path, *, gaits: Sequence[str], cases: Sequence[str]
     ax.set_ylabel("solve time (ms), mean ± std")
     ax.legend()
     ax.grid(True, axis="y", lw=_GRID_LW)
-    fig.savefig(path, dpi=_DPI)
+    save_figure(fig, path, _DPI)
     return os.fspath(path)

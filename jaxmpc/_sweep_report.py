@@ -16,7 +16,7 @@ import os
 import numpy as np
 
 from jaxmpc._experiments import json_ready
-from jaxmpc._files import atomic_write
+from jaxmpc._files import atomic_write, save_figure
 from jaxmpc._sweep import load_sweep
 from jaxmpc._sweep_analysis import CARDINAL, WINDOW, angle_distance, impulse_95, region, survival, wilson
 from jaxmpc._sweep_config import load_sweep_config
@@ -56,7 +56,7 @@ def plot_region(results: dict, path: str) -> str:
     ax.set_theta_direction(1)
     ax.set_title("survival by push direction and impulse (N s)\nforward up, left to the left", fontsize=9)
     fig.colorbar(mesh, ax=ax, label="survival", shrink=0.8, pad=0.12)  # pad: room for the 270° label
-    fig.savefig(path, dpi=_DPI)
+    save_figure(fig, path, _DPI)
     return path
 
 
@@ -84,7 +84,7 @@ def plot_curves(results: dict, path: str) -> str:
     ax.set_ylim(-0.02, 1.02)
     ax.grid(True, lw=0.3)
     ax.legend(fontsize=8)
-    fig.savefig(path, dpi=_DPI)
+    save_figure(fig, path, _DPI)
     return path
 
 
@@ -103,7 +103,7 @@ def plot_histograms(results: dict, path: str) -> str:
         ax.tick_params(labelsize=7)
     axes[0].set_ylabel("rollouts", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=_DPI)
+    save_figure(fig, path, _DPI)
     return path
 
 
@@ -121,7 +121,7 @@ def plot_mismatch(results: dict, path: str) -> str:
     fig.colorbar(mesh, ax=ax, label="survival")
     ax.set_xlabel("truth mass / model mass")
     ax.set_ylabel("truth inertia / model inertia")
-    fig.savefig(path, dpi=_DPI)
+    save_figure(fig, path, _DPI)
     return path
 
 

@@ -257,8 +257,9 @@ def tune(config: TuneConfig, out: str | os.PathLike | None = None, *, resume: bo
         history["grad_norm"].append(float(jnp.sqrt(sum(jnp.sum(g**2) for g in jax.tree_util.tree_leaves(grad)))))
         history["train_failures"].append(float(np.sum(np.asarray(terms.failures))))
         history["train_fallen"].append(float(np.sum(np.asarray(terms.fallen))))
-        if not np.isfinite(loss):
-            raise RuntimeError(f"tuning step {k}: the training loss is not finite ({loss})")
+        if not np.isfinite(loss) or not np.isfinite(history["grad_norm"][-1]):
+            raise FloatingPointError(f"tuning step {k}: the training loss or its gradient is not finite (loss "
+                                     f"{loss}); the checkpoint keeps the last finite step")
         if k < config.steps:
             updates, opt_state = optimizer.update(grad, opt_state, params)
             params = jax.tree_util.tree_map(lambda p, u: p + u, params, updates)

@@ -35,6 +35,7 @@ the key, before anything is compiled.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import re
@@ -80,7 +81,7 @@ class TuneConfig:
         tune_duty: also tune the duty factors (one scale factor on every
             stance duration at the same period); only for gaits whose cycle
             starts at a touchdown and where no lift-off coincides with a
-            touchdown (flying_trot, bound_flight): elsewhere moving a lift-off
+            touchdown (flying_trot, bound_flight, pronk): elsewhere moving a lift-off
             adds phases, a change of structure rather than of a number.
         duty_range: its scale factor stays in ``[low, high]``, where the phase
             order of the gait must hold.
@@ -118,6 +119,8 @@ class TuneConfig:
         _finite("tune.yaw_rate", self.yaw_rate, -3.0, 3.0)
         if not isinstance(self.start, str) or not self.start:
             raise ValueError(f"tune.start must be one of {STARTS} or a weights file path, got {self.start!r}")
+        if self.start not in STARTS:  # absolute: a run folder's tune.toml reads back the same file
+            object.__setattr__(self, "start", os.path.abspath(self.start))
         if not isinstance(self.tie_feet, bool):
             raise ValueError(f"tune.tie_feet must be true or false, got {self.tie_feet!r}")
         for flag, rng in (("tune_period", "period_range"), ("tune_duty", "duty_range")):
@@ -172,10 +175,12 @@ def _check_duty(gait: str, duty_range) -> None:
     n = int(table.n_phases)
     lift = np.asarray(lift_off_shift(table))[:n] > 0
     touch = np.asarray(table.touchdown)[:n].any(axis=-1)
-    if n < 2 or lift[0] or np.any(lift & touch):
+    if not lift.any():
+        raise ValueError(f"tune.tune_duty: the {gait} gait has no lift-offs (no stance to shorten)")
+    if lift[0] or np.any(lift & touch):
         raise ValueError(f"tune.tune_duty: in the {gait} gait a lift-off coincides with a touchdown (or starts the "
                          "cycle), so a duty factor change adds phases; tune the period, or pick a gait such as "
-                         "flying_trot or bound_flight")
+                         "flying_trot, bound_flight or pronk")
     for factor in duty_range:
         d = np.asarray(scale_duty(table, np.log(factor)).duration)[:n]
         if np.any(d <= 1e-6):
@@ -253,7 +258,7 @@ def load_tune_config(path: str | os.PathLike) -> TuneConfig:
 
 def tune_config_to_toml(c: TuneConfig) -> str:
     """The TOML text of ``c`` (read back by :func:`load_tune_config` to an equal config)."""
-    q = lambda s: '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'  # noqa: E731
+    q = json.dumps  # a JSON string is a TOML basic string (control characters escaped)
     lines = ["[tune]", f"gait = {q(c.gait)}", f"speed = {float(c.speed)!r}", f"yaw_rate = {float(c.yaw_rate)!r}",
              f"start = {q(c.start)}", f"tie_feet = {'true' if c.tie_feet else 'false'}",
              f"tune_period = {'true' if c.tune_period else 'false'}",

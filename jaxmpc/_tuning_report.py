@@ -8,7 +8,7 @@ import os
 import numpy as np
 
 from jaxmpc._experiments import json_ready
-from jaxmpc._files import atomic_write
+from jaxmpc._files import atomic_write, save_figure
 from jaxmpc._sweep_report import figure
 
 __all__ = ["write_tuning_report"]
@@ -40,7 +40,7 @@ def plot_losses(history: dict, path: str) -> str:
     extra = ax2.get_legend_handles_labels()
     ax.legend(lines[0] + extra[0], lines[1] + extra[1], fontsize=8, loc="upper right")
     fig.tight_layout()
-    fig.savefig(path, dpi=_DPI)
+    save_figure(fig, path, _DPI)
     return path
 
 
@@ -60,7 +60,7 @@ def plot_weights(start, tuned, path: str) -> str:
         ax.grid(True, axis="y", alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=_DPI)
+    save_figure(fig, path, _DPI)
     return path
 
 
@@ -110,6 +110,9 @@ def write_tuning_report(out: str, config, result) -> str:
     if config.tune_duty:
         lines.append(f"| stance duration scale (duty) | 1 | {result.duty_scale:.4g} "
                      f"(range {list(config.duty_range)}) |")
+    if config.tune_period or config.tune_duty:
+        lines += ["", "The weights were tuned together with the gait timing above: `weights.toml` holds Q and R only "
+                  "(`summary.json` the timing), and `jaxmpc run --weights` runs the gait as defined."]
     lines += ["",
               f"Solves that did not converge in training (zero gradient, counted): {summary['train_failures_total']}. "
               f"Wall time per step: {summary['step_s_median']:.2f} s median (the first, compiling: "

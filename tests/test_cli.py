@@ -67,6 +67,7 @@ def test_run_owns_its_folder_and_writes_strict_json(tmp_path, capsys):
     (["run", "--duration", "1", "--push", "9:1,0,0"], "--push at 9.0 s: must be in [0, --duration 1.0)"),
     (["run", "--push", "nan:1,0,0"], "--push nan:1.0,0.0,0.0: time and impulse must be finite"),
     (["run", "--weights", "missing.toml"], "--weights"),
+    (["tune", "--resume", "somewhere", "--out", "elsewhere"], "--resume DIR continues DIR: not with --out"),
     (["problem", "--gait", "trot", "--horizon", "0"], "--horizon must be an integer in [1, 8]"),
     (["problem", "--gait", "trot", "--seed", "-3"], "--seed must be an integer in [0,"),
     (["problem", "--gait", "trot", "--phase", "7"], "--phase must be an integer in [0, 1]"),
@@ -79,6 +80,31 @@ def test_flags_are_named_in_one_line(argv, match, capsys, tmp_path):
     err = capsys.readouterr().err
     assert match in err, err
     assert len(err.strip().splitlines()) == 1, err
+
+
+def test_a_bad_weights_file_keeps_the_previous_results(tmp_path, capsys):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "summary.json").write_text("{}")
+    assert main(["run", "--weights", str(tmp_path / "missing.toml"), "--out", str(out)]) == 2
+    assert (out / "summary.json").read_text() == "{}"
+
+
+def test_damaged_compressed_file_is_named(tmp_path, capsys):
+    import numpy as np
+
+    good = tmp_path / "good.npz"
+    assert main(["problem", "--gait", "trot", "--out", str(good)]) == 0
+    packed = tmp_path / "packed.npz"
+    np.savez_compressed(packed, **dict(np.load(good)))
+    raw = bytearray(packed.read_bytes())
+    start = raw.find(b"x0.npy") + 40
+    raw[start:start + 40] = bytes(40)  # zero part of the deflate stream
+    packed.write_bytes(bytes(raw))
+    capsys.readouterr()
+    assert main(["solve", str(packed)]) == 2
+    err = capsys.readouterr().err
+    assert "packed.npz" in err and len(err.strip().splitlines()) == 1, err
 
 
 def test_solve_refuses_bad_iterations_before_reading(tmp_path, capsys):

@@ -126,6 +126,18 @@ def test_duty_factor_only_where_it_keeps_the_phases():
     with pytest.raises(ValueError, match="tune.duty_range: at 3 the flying_trot gait's phase order changes"):
         TuneConfig(gait="flying_trot", tune_duty=True, duty_range=(0.8, 3.0))
     assert TuneConfig(gait="bound_flight", tune_duty=True).tune_duty
+    assert TuneConfig(gait="pronk", tune_duty=True).tune_duty  # lift-offs (row 1) apart from touchdowns (row 0)
+    with pytest.raises(ValueError, match="the stand gait has no lift-offs"):
+        TuneConfig(gait="stand", tune_duty=True)
+
+
+def test_relative_start_file_is_kept_absolute(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    config = TuneConfig(start="w.toml")
+    assert config.start == str(tmp_path / "w.toml")
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "tune.toml").write_text(tune_config_to_toml(config))
+    assert load_tune_config(tmp_path / "run" / "tune.toml") == config  # a resume finds the same file
 
 
 @pytest.fixture(scope="module")
