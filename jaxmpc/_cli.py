@@ -262,7 +262,6 @@ def _parse_push(text: str):
 def _cmd_run(args) -> int:
     import dataclasses
     import json
-    import math
 
     from jaxmpc._experiments import json_ready, simulate, summary, time_solves
     from jaxmpc._files import atomic_write

@@ -9,14 +9,12 @@ with ``allow_pickle=False``: loading never unpickles.
 from __future__ import annotations
 
 import os
-import zipfile
-import zlib
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
 
-from jaxmpc._files import atomic_write
+from jaxmpc._files import atomic_write, read_npz
 from jaxmpc._problem import Problem, problem_shapes
 from jaxmpc._validation import check_array
 
@@ -36,40 +34,6 @@ _BOOL = {"contact", "link", "foothold_fixed"}
 # Sign conditions: weights and step lengths ≥ 0; mass, inertia, friction and reach > 0.
 _NONNEG = {"dt", "Q", "R", "QT"}
 _POSITIVE = {"m", "inertia", "mu", "lmax"}
-
-
-def _read_npz(path: str) -> dict[str, np.ndarray]:
-    """The arrays of the ``.npz`` archive ``path``, or a ``ValueError`` that names the file and what is wrong."""
-    what = f"problem file {path!r}"
-    try:
-        with open(path, "rb") as fh:
-            magic = fh.read(6)
-    except OSError as err:
-        raise ValueError(f"cannot read {what}: {err.strerror or err}") from None
-    if not magic:
-        raise ValueError(f"{what} is empty")
-    if magic.startswith(b"\x93NUMPY"):
-        raise ValueError(f"{what} is a single .npy array, not an .npz archive of named arrays")
-    if not magic.startswith(b"PK"):
-        raise ValueError(f"{what} is not an .npz archive (a zip file of .npy arrays)")
-    with open(path, "rb") as fh:  # our handle: closed even when numpy fails half way through the archive
-        try:
-            data = np.load(fh, allow_pickle=False)
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
-            raise ValueError(f"{what} is damaged or truncated: not a readable .npz archive ({err})") from None
-        arrays = {}
-        with data:
-            for key in data.files:
-                try:
-                    arrays[key] = data[key]
-                except ValueError as err:
-                    if "allow_pickle" in str(err) or "Object arrays" in str(err):
-                        raise ValueError(f"{what}: key {key!r} holds Python objects; jaxmpc reads only numbers, "
-                                         "booleans and strings") from None
-                    raise ValueError(f"{what}: key {key!r} cannot be read ({err})") from None
-                except (OSError, EOFError, zipfile.BadZipFile, zlib.error, NotImplementedError) as err:
-                    raise ValueError(f"{what} is damaged: key {key!r} cannot be read ({err})") from None
-    return arrays
 
 
 class ProblemFile(NamedTuple):
@@ -129,7 +93,7 @@ def load_problem(path: str | os.PathLike) -> ProblemFile:
     Raises:
         ValueError: naming the missing or malformed key.
     """
-    arrays = _read_npz(os.fspath(path))
+    arrays = read_npz(os.fspath(path), "problem file")
     if "format" in arrays:
         version = arrays["format"]
         version = version.item() if version.shape == () else version

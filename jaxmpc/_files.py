@@ -1,4 +1,4 @@
-"""Output files: atomic writes and the provenance (package version, source commit) a result carries."""
+"""Files in and out: atomic writes, safe reading of .npz and TOML inputs, run folders, provenance (version, commit)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,8 @@ import os
 import subprocess
 import tempfile
 
-__all__ = ["atomic_write", "check_run_folder", "package_version", "read_toml", "save_figure", "source_commit"]
+__all__ = ["atomic_write", "check_run_folder", "package_version", "read_npz", "read_toml", "save_figure",
+           "source_commit"]
 
 
 def atomic_write(path: str, write) -> None:
@@ -91,3 +92,45 @@ def save_figure(fig, path, dpi: float) -> None:
     path = os.fspath(path)
     fmt = os.path.splitext(path)[1].lstrip(".").lower() or "png"
     atomic_write(path, lambda fh: fig.savefig(fh, format=fmt, dpi=dpi))
+
+
+def read_npz(path: str, what: str) -> dict:
+    """The arrays of the ``.npz`` archive ``path`` (``what`` names it), or a ``ValueError`` saying what is wrong.
+
+    Never unpickles: object arrays are refused, naming the key.
+    """
+    import zipfile
+    import zlib
+
+    import numpy as np
+
+    what = f"{what} {path!r}"
+    try:
+        with open(path, "rb") as fh:
+            magic = fh.read(6)
+    except OSError as err:
+        raise ValueError(f"cannot read {what}: {err.strerror or err}") from None
+    if not magic:
+        raise ValueError(f"{what} is empty")
+    if magic.startswith(b"\x93NUMPY"):
+        raise ValueError(f"{what} is a single .npy array, not an .npz archive of named arrays")
+    if not magic.startswith(b"PK"):
+        raise ValueError(f"{what} is not an .npz archive (a zip file of .npy arrays)")
+    with open(path, "rb") as fh:  # our handle: closed even when numpy fails half way through the archive
+        try:
+            data = np.load(fh, allow_pickle=False)
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+            raise ValueError(f"{what} is damaged or truncated: not a readable .npz archive ({err})") from None
+        arrays = {}
+        with data:
+            for key in data.files:
+                try:
+                    arrays[key] = data[key]
+                except ValueError as err:
+                    if "allow_pickle" in str(err) or "Object arrays" in str(err):
+                        raise ValueError(f"{what}: key {key!r} holds Python objects; jaxmpc reads only numbers, "
+                                         "booleans and strings") from None
+                    raise ValueError(f"{what}: key {key!r} cannot be read ({err})") from None
+                except (OSError, EOFError, zipfile.BadZipFile, zlib.error, NotImplementedError) as err:
+                    raise ValueError(f"{what} is damaged: key {key!r} cannot be read ({err})") from None
+    return arrays

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmpc._experiments import resolve_config
+from jaxmpc._files import read_npz, read_toml
 from jaxmpc._gaits import get_gait
 from jaxmpc._params import Params, Weights, validate_weights
 from jaxmpc._rotations import euler_to_quat
@@ -96,17 +97,8 @@ def load_weights(path: str | None) -> Weights:
     """Cost weights from a ``.npz`` or ``.toml`` file with ``Q`` (12,), ``R`` (24,), optional ``QT`` (12,)."""
     if path is None:
         return Weights()
-    try:
-        if path.endswith(".toml"):
-            import tomllib
-
-            with open(path, "rb") as fh:
-                data = tomllib.load(fh)
-        else:
-            with np.load(path, allow_pickle=False) as f:
-                data = {k: f[k] for k in f.files}
-    except (OSError, ValueError) as err:
-        raise ValueError(f"cannot read weights file {path!r}: {err}") from None
+    # The same readers as every other input file: one-line errors naming the file, never unpickling.
+    data = read_toml(path, "weights file") if path.endswith(".toml") else read_npz(path, "weights file")
     bad = sorted(set(data) - {"Q", "R", "QT"})
     if bad or "Q" not in data or "R" not in data:
         raise ValueError(f"weights file {path!r} must hold Q (12) and R (24), optionally QT (12); "

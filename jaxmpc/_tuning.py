@@ -130,13 +130,14 @@ class TuningSet(NamedTuple):
     spec: LossSpec
 
 
-def tuning_set(config: TuneConfig, which: str = "train") -> TuningSet:
+def tuning_set(config: TuneConfig, which: str = "train", start: Weights | None = None) -> TuningSet:
     """The start parameters, the batch and the loop of ``config``'s ``"train"`` or ``"validation"`` set.
 
     ``tuning_loss(*tuning_set(config))`` is the loss the tuner takes at its start.
+    ``start``: the start weights, if already read (:func:`start_weights`).
     """
     check_choice("which", which, ("train", "validation"))
-    start = start_weights(config)
+    start = start_weights(config) if start is None else start
     params, free = params_from_weights(start, tie_feet=config.tie_feet, period=config.tune_period,
                                        duty=config.tune_duty)
     sweep = getattr(config, which)
@@ -217,8 +218,8 @@ def tune(config: TuneConfig, out: str | os.PathLike | None = None, *, resume: bo
         _prepare(config, out, resume)
     elif resume:
         raise ValueError("resume needs the folder of the run (out)")
-    params, free, train, train_loop, _ = tuning_set(config, "train")
-    _, _, val, val_loop, _ = tuning_set(config, "validation")
+    params, free, train, train_loop, _ = tuning_set(config, "train", start)
+    _, _, val, val_loop, _ = tuning_set(config, "validation", start)
     optimizer = _optimizer(config)
     opt_state = optimizer.init(params)
     history = {k: [] for k in _HISTORY}
