@@ -33,6 +33,7 @@ from jaxmpc._references import reference_inputs as reference_inputs
 
 # Solver
 from jaxmpc._solver import solve as solve
+from jaxmpc._solver import solve_batch as solve_batch
 from jaxmpc._solver import solve_problem as solve_problem
 from jaxmpc._solver_types import SolverOptions as SolverOptions
 from jaxmpc._solver_types import Solution as Solution
@@ -146,6 +147,7 @@ __all__ = [
     "desired_trajectory",
     "reference_inputs",
     "solve",
+    "solve_batch",
     "solve_problem",
     "SolverOptions",
     "Solution",

@@ -8,15 +8,30 @@ solver's and the closed loop's batched entry points.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import numpy as np
 from jax import lax
 
-__all__ = ["batch_chunk", "map_batch"]
+__all__ = ["QUEUE_SLOTS", "Queue", "batch_chunk", "map_batch"]
+
+#: Members iterated in lock step by ``chunk="queue"`` (:mod:`jaxmpc._compaction`).
+QUEUE_SLOTS = 64
+
+
+class Queue(NamedTuple):
+    """A resolved ``chunk="queue"``: ``slots`` members in lock step, refilled from the batch as they converge."""
+
+    slots: int
 
 
 def batch_chunk(chunk, batch_size: int) -> int:
     """Resolve a ``chunk`` argument: how many batch members run in lock step (vmapped).
+
+    ``"queue"`` resolves to a :class:`Queue`: ``QUEUE_SLOTS`` members in lock
+    step, each slot refilled from the batch when its member stops
+    (:mod:`jaxmpc._compaction`), so that no member waits for the slowest.
 
     ``"auto"`` is 1 on the CPU and the whole batch on an accelerator.  On the
     CPU the problems are small, XLA runs batched small operations at a low
@@ -26,12 +41,15 @@ def batch_chunk(chunk, batch_size: int) -> int:
     on the CPU today (``benchmarks/RESULTS.md``, solver benchmark §(b)).  On a
     GPU the batch is the parallelism, so it is vmapped whole.
     """
+    if chunk == "queue":
+        return Queue(max(1, min(QUEUE_SLOTS, int(batch_size))))
     if chunk == "auto":
         return 1 if jax.default_backend() == "cpu" else max(int(batch_size), 1)
     if chunk is None:
         return max(int(batch_size), 1)
     if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
-        raise ValueError(f"chunk must be a positive integer, None (vmap the whole batch) or 'auto', got {chunk!r}")
+        raise ValueError("chunk must be a positive integer, None (vmap the whole batch), 'queue' or 'auto', "
+                         f"got {chunk!r}")
     return int(chunk)
 
 

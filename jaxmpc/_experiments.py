@@ -219,7 +219,9 @@ def simulate_batch(scenario: Scenario, config: LoopConfig = LoopConfig(), *, tim
         chunk: solves run in lock step (vmapped) at each phase; chunks run in
             sequence (``lax.map``), while the truth model and everything else
             is vmapped over the whole batch (:func:`closed_loop_batch`).
-            ``None``: the whole batch vmapped; ``"auto"`` (default): 1 on the
+            ``None``: the whole batch vmapped; ``"queue"``: the solves in
+            lock step 64 at a time, each slot refilled as its member converges
+            (:func:`jaxmpc.solve_batch`); ``"auto"`` (default): 1 on the
             CPU, where each solve then stops at its own iteration count, the
             whole batch on an accelerator (:func:`jaxmpc.batch_chunk`).
             Results do not depend on it.

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxmpc import _linalg
+from jaxmpc._compaction import run_queue
 from jaxmpc._condensed import Derivatives, derivatives
 from jaxmpc._interior_point import State, barrier, padding_diagonal, run
 from jaxmpc._layout import Layout, masks
@@ -23,7 +24,7 @@ from jaxmpc._problem import Problem
 from jaxmpc._rollout import constraints, cost, friction, reach
 from jaxmpc._solver_types import SolverOptions, Status
 
-__all__ = ["converged", "solve_implicit"]
+__all__ = ["converged", "solve_implicit", "solve_implicit_queue"]
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
@@ -89,18 +90,22 @@ def converged(state: State, lay: Layout):
 
 
 def _bwd(options, res, cot):
+    del options
+    return None, _problem_cotangent(*res, cot.z), None
+
+
+def _problem_cotangent(state: State, problem: Problem, lay: Layout, cot_z):
     """Cotangent of the problem data: ``−(∂θ∇L)ᵀ w − (∂θ g)ᵀ y`` with ``(w, y)`` of :func:`_adjoint`.
 
     Zero where the solve did not converge (its status says so) or the KKT
     matrix is singular there: a batch's gradient is never NaN.
     """
-    state, problem, lay = res
     z, s, lam = state.z, state.s, state.lam
     var_mask, _ = masks(lay)
     der = derivatives(z, lam, problem, lay)
     # The KKT matrix itself: the proximal term only steers iterates (an R = 0 problem
     # has no unique solution to differentiate).
-    adj = _adjoint(der, s, lam, var_mask, jnp.where(var_mask, cot.z, 0.0))
+    adj = _adjoint(der, s, lam, var_mask, jnp.where(var_mask, cot_z, 0.0))
     S = lay.slot_stage.shape[0]
 
     def conditions(prob):
@@ -117,7 +122,31 @@ def _bwd(options, res, cot):
         lambda x, t: None if x is None else (jnp.where(usable, x, jnp.zeros_like(x))
                                              if jnp.issubdtype(t.dtype, jnp.inexact) else None),
         p_bar, problem, is_leaf=lambda x: x is None)
-    return None, p_bar, None
+    return p_bar
 
 
 solve_implicit.defvjp(_fwd, _bwd)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def solve_implicit_queue(options: SolverOptions, slots: int, z0, problem: Problem, lay: Layout, active) -> State:
+    """:func:`jaxmpc._compaction.run_queue` over a batch, reverse-differentiated at each member's solution.
+
+    The solution map of a member does not depend on how its iterates were
+    scheduled, so the backward pass is :func:`solve_implicit`'s, vmapped.
+    """
+    return run_queue(z0, problem, lay, options, slots, active)
+
+
+def _fwd_queue(options, slots, z0, problem, lay, active):
+    state = run_queue(z0, problem, lay, options, slots, active)
+    return state, (state, problem, lay)
+
+
+def _bwd_queue(options, slots, res, cot):
+    del options, slots
+    p_bar = jax.vmap(_problem_cotangent)(*res, cot.z)
+    return None, p_bar, None, None
+
+
+solve_implicit_queue.defvjp(_fwd_queue, _bwd_queue)

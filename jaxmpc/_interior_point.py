@@ -217,8 +217,17 @@ def _max_step(v, dv):
     return jnp.minimum(1.0, jnp.min(ratio))
 
 
-def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, max_iter: int, prox) -> State:
-    """One interior-point iteration; ``prox`` is :func:`proximal_weights` (constant, computed once by ``run``)."""
+def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, max_iter: int, prox,
+         branch_free: bool = False) -> State:
+    """One interior-point iteration; ``prox`` is :func:`proximal_weights` (constant, computed once by ``run``).
+
+    ``branch_free``: the same iterate computed with the same work whatever the
+    data (for batches in lock step, :mod:`jaxmpc._compaction`): both Newton
+    matrices factorised as one pair, both directions as one pair, every
+    line-search candidate of both evaluated together, and the choice between
+    them made by selection.  Otherwise real branches skip what is not needed
+    (one problem at a time).
+    """
     z, s, lam = state.z, state.s, state.lam
     var_mask, con_mask = masks(lay)
     der = derivatives(z, lam, problem, lay)
@@ -307,7 +316,29 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
         k_ls, _ = lax.while_loop(untried, next_candidate, (jnp.zeros((), jnp.int32), acceptable(alphas[0])))
         return k_ls
 
-    if options.unrolled:  # reverse-differentiated: all candidates at once
+    def ladder(d):
+        """Index of the first acceptable candidate step (the last one if none is), all candidates evaluated at once."""
+        acceptable, alphas = acceptance(d)
+        ok = jax.vmap(acceptable)(alphas)
+        return jnp.where(jnp.any(ok), jnp.argmax(ok), _LINE_SEARCH_STEPS - 1).astype(jnp.int32)
+
+    if branch_free and not options.unrolled:
+        mats = newton_matrices(der, s, lam, var_mask, prox)
+        pair = jax.vmap(_linalg.cholesky)(jnp.stack([mats.exact(), mats.gauss_newton()]))
+        exact_ok = jnp.all(jnp.isfinite(pair.L[0]))
+        dirs = jax.vmap(lambda f: direction(f, _linalg.cho_solve))(pair)
+        ks = jax.vmap(ladder)(dirs)
+        first = lambda t: jax.tree_util.tree_map(lambda a: a[0], t)  # noqa: E731
+        second = lambda t: jax.tree_util.tree_map(lambda a: a[1], t)  # noqa: E731
+        # The selections of the branched version below, as arithmetic.
+        d_exact, k_exact = first(dirs), ks[0]
+        good = exact_ok & (d_exact.primal_step >= _EXACT_MIN_STEP) & (k_exact < _EXACT_MAX_BACKTRACK)
+        d_gn, k_gn = second(dirs), ks[1]
+        exact = good | (exact_ok & (d_exact.primal_step * _BACKTRACK ** k_exact
+                                    >= d_gn.primal_step * _BACKTRACK ** k_gn))
+        pick = lambda a, b: jnp.where(exact, a, b)  # noqa: E731
+        d, k_ls = jax.tree_util.tree_map(pick, d_exact, d_gn), pick(k_exact, k_gn)
+    elif options.unrolled:  # reverse-differentiated: all candidates at once
         L, exact = _factor_differentiable(newton_matrices(der, s, lam, var_mask, prox), s.dtype)
         d = direction(L, _linalg.cho_solve)
         acceptable, alphas = acceptance(d)

@@ -49,14 +49,14 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxmpc._batching import map_batch
+from jaxmpc._batching import Queue, map_batch
 from jaxmpc._gaits import GaitTable, horizon
 from jaxmpc._params import Weights, hip_offsets
 from jaxmpc._problem import Problem, build_problem_traced, seed_guess
 from jaxmpc._rotations import rot_to_euler, rotate_xy, safe_norm
 from jaxmpc._scenario import TIME_TOL, LoopConfig, PhaseRecord, Rollout, RolloutStats, Scenario
 from jaxmpc._simulator import TruthState, apply_push, measure, simulate_division
-from jaxmpc._solver import solve
+from jaxmpc._solver import solve, solve_batch
 from jaxmpc._solver_types import Guess, Solution, Status
 
 __all__ = ["PhaseSolve", "build_phase_problem", "closed_loop", "closed_loop_batch", "finish_loop", "initial_guess",
@@ -169,6 +169,22 @@ def _solve_phase(problem: Problem, init: Guess, running, config: LoopConfig) -> 
     """
     sol = lax.cond(running, lambda: solve(problem, config.solver, init),
                    lambda: _idle_solution(problem, init, config))
+    return _phase_plan(sol, problem, config)
+
+
+def _solve_phases(problem: Problem, init: Guess, running, config: LoopConfig, chunk) -> PhaseSolve:
+    """:func:`_solve_phase` for a batch: ``chunk`` members at a time, or queued (:func:`solve_batch`)."""
+    if not isinstance(chunk, Queue):
+        return map_batch(lambda a: _solve_phase(*a, config=config), (problem, init, running), chunk)
+    sol = solve_batch(problem, config.solver, init, slots=chunk.slots, active=running)
+    idle = jax.vmap(lambda p, i: _idle_solution(p, i, config))(problem, init)
+    sol = jax.tree_util.tree_map(lambda a, b: jnp.where(running.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
+                                 sol, idle)
+    return jax.vmap(lambda s, p: _phase_plan(s, p, config))(sol, problem)
+
+
+def _phase_plan(sol: Solution, problem: Problem, config: LoopConfig) -> PhaseSolve:
+    """The plan to run after a solve: the solution, or the reference policy after a failure."""
     finite = jnp.all(jnp.isfinite(sol.X)) & jnp.all(jnp.isfinite(sol.U))
     failed = (sol.status != Status.SUCCESS) | ~finite
     use = ~failed if config.on_failure == "reference" else finite
@@ -481,7 +497,8 @@ def closed_loop_batch(scenario: Scenario, config: LoopConfig, chunk: int) -> Rol
     Args:
         scenario: a :class:`Scenario` with one leading batch axis.
         config: a resolved :class:`LoopConfig`.
-        chunk: solves vmapped together (≥ the batch: the whole batch).
+        chunk: solves vmapped together (≥ the batch: the whole batch), or a
+            resolved ``"queue"`` (:func:`jaxmpc.batch_chunk`).
 
     Returns:
         A :class:`Rollout` with a leading batch axis.
@@ -492,7 +509,7 @@ def closed_loop_batch(scenario: Scenario, config: LoopConfig, chunk: int) -> Rol
 
     def body(c, _):
         pre = jax.vmap(lambda cc, sc: _before_solve(cc, sc, config))(c, scenario)
-        solved = map_batch(lambda a: _solve_phase(*a, config=config), (pre.problem, pre.init, pre.running), chunk)
+        solved = _solve_phases(pre.problem, pre.init, pre.running, config, chunk)
         c, record = jax.vmap(lambda cc, sc, pp, so: _after_solve(cc, sc, config, pp, so))(c, scenario, pre, solved)
         return c, jax.vmap(lambda r: _outputs(r, config))(record)
 

@@ -17,8 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from jaxmpc._batching import batch_chunk, map_batch
-from jaxmpc._implicit import converged, solve_implicit
+from jaxmpc._batching import Queue, batch_chunk, map_batch
+from jaxmpc._implicit import converged, solve_implicit, solve_implicit_queue
 from jaxmpc._interior_point import run
 from jaxmpc._layout import encode, layout, required_sizes
 from jaxmpc._problem import Problem, max_violation, objective, validate_problem
@@ -26,7 +26,7 @@ from jaxmpc._rollout import decode
 from jaxmpc._solver_types import Guess, Solution, SolverOptions, Status
 from jaxmpc._validation import check_array, check_type
 
-__all__ = ["solve", "solve_jit", "solve_problem"]
+__all__ = ["solve", "solve_batch", "solve_jit", "solve_problem"]
 
 
 def solve(problem: Problem, options: SolverOptions = SolverOptions(), init: Guess | None = None) -> Solution:
@@ -43,17 +43,55 @@ def solve(problem: Problem, options: SolverOptions = SolverOptions(), init: Gues
         A :class:`Solution`.  A failed member reports its status; it never
         turns the batch into NaN.
     """
+    lay, z0 = _start(problem, options, init)
+    if options.unrolled:
+        return _finish(run(z0, problem, lay, options), problem, lay, options)
+    return _finish(solve_implicit(options, z0, problem, lay), problem, lay, options)
+
+
+def solve_batch(problem: Problem, options: SolverOptions = SolverOptions(), init: Guess | None = None, *,
+                slots: int = 64, active=None) -> Solution:
+    """Solve a batch of problems (leading axis of every leaf), ``slots`` at a time refilled as members converge.
+
+    Pure JAX like :func:`solve` (jit with ``options`` and ``slots`` static);
+    each member's result is the one :func:`solve` would give it under ``vmap``
+    and does not depend on the batch (:mod:`jaxmpc._compaction`).  Reverse
+    mode differentiates at each member's solution.
+
+    Args:
+        problem: a batch of problems.
+        options: :class:`SolverOptions` (``unrolled`` falls back to ``vmap(solve)``).
+        init: optional batch of :class:`Guess`.
+        slots: members iterated in lock step.
+        active: optional (batch,) bool; inactive members are not solved (status
+            ``MAX_ITERATIONS``, 0 iterations).
+
+    Raises:
+        ValueError: for a ``slots`` that is not a positive integer.
+    """
+    if isinstance(slots, bool) or not isinstance(slots, (int, np.integer)) or slots < 1:
+        raise ValueError(f"slots must be a positive integer, got {slots!r}")
+    if options.unrolled:
+        return jax.vmap(lambda p, i: solve(p, options, i))(problem, init)
+    lay, z0 = jax.vmap(lambda p, i: _start(p, options, i))(problem, init)
+    state = solve_implicit_queue(options, int(slots), z0, problem, lay, active)
+    return jax.vmap(lambda st, p, ll: _finish(st, p, ll, options))(state, problem, lay)
+
+
+def _start(problem: Problem, options: SolverOptions, init: Guess | None):
+    """The layout and the starting free variables of one problem."""
     T = problem.dt.shape[0]
     lay = layout(problem, options.max_slots or 4 * T, options.max_footholds or 4 * T)
     if init is None:
         init = Guess(problem.xd.at[0].set(problem.x0), problem.uref)
     z0 = encode(Guess(jnp.asarray(init.X), jnp.asarray(init.U)), problem, lay)
-    z0 = lax.stop_gradient(z0)
-    lay = jax.tree_util.tree_map(lax.stop_gradient, lay)
-    if options.unrolled:
-        state = run(z0, problem, lay, options)
-    else:
-        state = solve_implicit(options, z0, problem, lay)
+    return jax.tree_util.tree_map(lax.stop_gradient, lay), lax.stop_gradient(z0)
+
+
+def _finish(state, problem: Problem, lay, options: SolverOptions) -> Solution:
+    """The :class:`Solution` in the paper's variables from the final iterate."""
+    T = problem.dt.shape[0]
+    if not options.unrolled:
         # A solve that did not converge has no solution map to differentiate: its
         # cotangent is zero (the status flags it), also along the paths that bypass z*
         # (the rollout from x̂_0, the objective), so a batch's gradient is never NaN
@@ -80,6 +118,8 @@ solve_jit = jax.jit(solve, static_argnames=("options",))
 
 
 def _solve_batch(problem, init, options, chunk):
+    if isinstance(chunk, Queue):
+        return solve_batch(problem, options, init, slots=chunk.slots)
     return map_batch(lambda a: solve(a[0], options, a[1]), (problem, init), chunk)
 
 
@@ -98,8 +138,10 @@ def solve_problem(problem: Problem, options: SolverOptions | None = None, init: 
         options: :class:`SolverOptions`.
         init: optional :class:`Guess` (with the same batch axes).
         chunk: batch members solved in lock step (vmapped); chunks run in
-            sequence.  ``None`` vmaps the whole batch; ``"auto"`` (default)
-            picks per backend (:func:`batch_chunk`).  Results do not depend on it.
+            sequence.  ``None`` vmaps the whole batch; ``"queue"``: 64 in lock
+            step, refilled as they converge (:func:`solve_batch`); ``"auto"``
+            (default) picks per backend (:func:`batch_chunk`).  Results do not
+            depend on it.
 
     Raises:
         ValueError: for malformed problems (wrong shapes, NaN data) or a bad ``chunk``.

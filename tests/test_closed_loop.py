@@ -215,6 +215,17 @@ def test_mapped_batch_equals_vmapped(batch, batch_scenarios):
         simulate_batch(stack_scenarios(batch_scenarios), CONFIG, chunk=0)
 
 
+def test_queued_batch_equals_vmapped(batch, batch_scenarios):
+    """The queued lock step (``chunk="queue"``; the fallen rollout's later solves skipped) gives the
+    vmapped batch's rollouts, iteration counts included."""
+    queued = simulate_batch(stack_scenarios(batch_scenarios), CONFIG, chunk="queue")
+    a, a_its = _split_iterations(jax.tree_util.tree_map(np.asarray, queued))
+    b, b_its = _split_iterations(jax.tree_util.tree_map(np.asarray, batch))
+    assert tree_allclose(a, b, rtol=BATCH_TOL, atol=BATCH_TOL)
+    running = np.asarray(batch.log.running)
+    np.testing.assert_array_equal(a_its["log"][running], b_its["log"][running])
+
+
 def test_batch_follows_time_varying_commands(batch):
     s = summary(batch)
     log = jax.tree_util.tree_map(np.asarray, batch.log)

@@ -147,6 +147,9 @@ def test_bad_chunk_is_rejected():
     for chunk in (0, -2, 1.5, "fast"):
         with pytest.raises(ValueError, match="chunk"):
             jaxmpc.solve_problem(stack([p, p]), chunk=chunk)
+    for slots in (0, 2.0, True):
+        with pytest.raises(ValueError, match="slots"):
+            jaxmpc.solve_batch(stack([p, p]), slots=slots)
 
 
 def test_failures_report_status_not_nan(solve8_batch):
@@ -175,7 +178,7 @@ def test_layout_overflow_is_reported(solve8):
 # and in 11 from Table III's case-B seed; the fast turning bound needs 16, so it alone
 # stops at the cap.  The stand has 32 stance slots, T8 allows 16.
 CAPPED = dataclasses.replace(T8, max_iterations=13)
-CHUNKS = (1, None)
+CHUNKS = (1, None, "queue")
 BATCH_STATUS = [jaxmpc.Status.SUCCESS, jaxmpc.Status.MAX_ITERATIONS, jaxmpc.Status.LAYOUT_OVERFLOW, jaxmpc.Status.SUCCESS,
                 jaxmpc.Status.SUCCESS, jaxmpc.Status.SUCCESS]
 # chunk changes only how members are scheduled; vmap reorders reductions (measured:
@@ -240,6 +243,45 @@ def test_solve_problem_results_do_not_depend_on_chunk(chunked):
             err = np.max(np.abs(a - b), axis=axes) / np.max(np.abs(b), axis=axes)  # per member, normwise
             assert np.all(err <= CHUNK_TOL), (c, name, err)
         np.testing.assert_allclose(np.asarray(sol.objective), np.asarray(ref.objective), rtol=CHUNK_TOL)
+
+
+@pytest.fixture(scope="module")
+def queued():
+    """``solve_batch`` with two slots: every batch below runs the same two-wide lock step."""
+    return jax.jit(lambda p, i: jaxmpc.solve_batch(p, CAPPED, i, slots=2))
+
+
+def test_queued_member_does_not_depend_on_its_batch(chunked, queued):
+    """A member's result is the same bit for bit whether it is solved among the six problems
+    of ``chunked`` or among three others in another order and slot (the capped bound member
+    holds a slot for 13 iterations in the first batch, the overflowing stand one in neither)."""
+    problems, guesses, _ = chunked
+    first = queued(stack(problems), stack(guesses))
+    order = [4, 1, 0]
+    sol = queued(stack([problems[k] for k in order]), stack([guesses[k] for k in order]))
+    for j, k in enumerate(order):
+        for name in ("X", "U", "objective", "iterations", "status", "stationarity"):
+            np.testing.assert_array_equal(np.asarray(getattr(sol, name)[j]), np.asarray(getattr(first, name)[k]),
+                                          err_msg=f"{name} of member {k}")
+
+
+def test_queued_solve_skips_inactive_members_and_differentiates_at_the_solution(chunked):
+    """``active=False`` members are not iterated; the gradient through ``solve_batch`` is the one
+    through ``vmap(solve)`` (both implicit, at each member's solution)."""
+    problems, guesses, _ = chunked
+    batch = stack([problems[0], problems[4], problems[5]])
+    sol = jaxmpc.solve_batch(batch, CAPPED, slots=2, active=jnp.array([True, False, True]))
+    assert np.asarray(sol.iterations).tolist()[1] == 0
+    assert int(sol.status[1]) == jaxmpc.Status.MAX_ITERATIONS and int(sol.status[0]) == 0
+
+    def loss(x0, solver):
+        return jnp.sum(solver(batch._replace(x0=x0)).objective)
+
+    queued = jax.jit(jax.grad(lambda x0: loss(x0, lambda p: jaxmpc.solve_batch(p, T8, slots=2))))(batch.x0)
+    mapped = jax.jit(jax.grad(lambda x0: loss(x0, jax.vmap(lambda p: jaxmpc.solve(p, T8)))))(batch.x0)
+    assert np.all(np.isfinite(np.asarray(queued))) and float(jnp.max(jnp.abs(queued))) > 0
+    scale = float(jnp.max(jnp.abs(mapped)))
+    np.testing.assert_allclose(np.asarray(queued), np.asarray(mapped), rtol=1e-8, atol=1e-8 * scale)
 
 
 def test_initial_guess_is_used(chunked, solve8):

@@ -1,0 +1,210 @@
+"""Batched solves on the CPU: one member at a time, queued lock step, whole batch in lock step.
+
+    python benchmarks/batched.py                 # trot, batches 64, 256, 1024
+    python benchmarks/batched.py --gait bound --batches 64,256
+
+Three ways of running ``solve_problem`` over one batch of perturbed problems
+(cold case-D starts, float64, tolerances 1e-6):
+
+* ``chunk=1``: ``lax.map``, one member after another (each stops at its own
+  iteration count; the CPU default of ``chunk="auto"``);
+* ``chunk="queue"``: 64 members in lock step with the branch-free iteration,
+  each slot refilled from the batch when its member stops
+  (``jaxmpc.solve_batch``);
+* ``chunk=None``: the whole batch vmapped (every member runs as long as the
+  slowest; only at the smaller batches).
+
+Then the cost of one iteration per member: the iteration (``step``) of one
+problem at a time against 64 in lock step, branched (``lax.cond``, which vmap
+turns into both branches and a selection) and branch-free.
+
+Every mode runs in its own process (a real compile, no shared in-memory
+cache); the compile time is the first call's time less the median of the
+timed calls.  Converged: solver status ``SUCCESS``.  Writes the ``batched``
+section of ``benchmarks/RESULTS.md`` and of ``docs/solver.md``; progress goes to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+MODES = {"map": 1, "queue": "queue", "vmap": None}
+LABELS = {"map": "`lax.map`, one at a time (`chunk=1`)", "queue": "queued lock step, 64 slots (`chunk=\"queue\"`)",
+          "vmap": "whole batch in lock step (`chunk=None`)"}
+VMAP_MAX_BATCH = 256  # the whole-batch mode pays the slowest member's iterations for every member
+REPEATS = 3
+STEP_BATCH, STEP_REPEATS = 64, 5
+
+
+def _problems(gait: str, n: int, seed0: int):
+    from benchmarks.solve import make_problems, sized_options, stack
+
+    problems, _ = make_problems(gait, n, 2, 4, seed0=seed0, label=f"build {n}")
+    return stack(problems), sized_options(problems)
+
+
+def worker_throughput(gait: str, mode: str, batches: list[int]) -> list[dict]:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jaxmpc
+
+    rows = []
+    for n in batches:
+        P, options = _problems(gait, n, 5000)
+        chunk = MODES[mode]
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(jaxmpc.solve_problem(P, options, chunk=chunk))
+        first = time.perf_counter() - t0
+        times = []
+        for _ in range(REPEATS):
+            t0 = time.perf_counter()
+            jax.block_until_ready(jaxmpc.solve_problem(P, options, chunk=chunk))
+            times.append(time.perf_counter() - t0)
+        it, status = np.asarray(out.iterations), np.asarray(out.status)
+        med = float(np.median(times))
+        rows.append({"gait": gait, "mode": mode, "batch": n, "compile_s": max(first - med, 0.0),
+                     "median_s": med, "rates": [n / t for t in times], "mean_iterations": float(it.mean()),
+                     "max_iterations": int(it.max()), "converged": int(np.sum(status == 0)),
+                     "objective": np.asarray(out.objective).tolist()})
+        print(f"  {gait} {mode} batch {n}: {n / med:.0f} solves/s", file=sys.stderr, flush=True)
+    return rows
+
+
+def worker_step(gait: str, mode: str) -> dict:
+    """µs per member and iteration of ``step`` (each member's step repeated STEP_REPEATS times)."""
+    import os
+
+    import jax
+    import jax.numpy as jnp
+    from jax import lax
+
+    jax.config.update("jax_enable_x64", True)
+    import jaxmpc
+    from jaxmpc import _interior_point, _layout
+
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    P, options = _problems(gait, STEP_BATCH, 1000)
+
+    def setup(p):
+        lay = _layout.layout(p, options.max_slots, options.max_footholds)
+        z0 = _layout.encode(jaxmpc.Guess(p.xd.at[0].set(p.x0), p.uref), p, lay)
+        return lay, _interior_point.initial_state(z0, p, lay), _interior_point.proximal_weights(p, lay)
+
+    lay, st, prox = jax.jit(jax.vmap(setup))(P)
+    branch_free = mode == "lock step, branch-free"
+
+    def one(args):
+        state, p, ll, xx = args
+
+        def body(s, _):
+            s = _interior_point.step(s, p, ll, options, options.max_iterations, xx, branch_free=branch_free)
+            return s._replace(k=jnp.zeros((), jnp.int32), done=jnp.asarray(False)), None
+
+        return lax.scan(body, state, None, length=STEP_REPEATS)[0].z
+
+    f = jax.jit((lambda *a: lax.map(one, a)) if mode == "one at a time" else (lambda *a: jax.vmap(one)(a)))
+    t0 = time.perf_counter()
+    f = f.lower(st, P, lay, prox).compile()
+    compile_s = time.perf_counter() - t0
+    cost = f.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    flops = float(cost.get("flops", float("nan"))) / STEP_BATCH / STEP_REPEATS
+    jax.block_until_ready(f(st, P, lay, prox))
+    times = []
+    for _ in range(REPEATS):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(st, P, lay, prox))
+        times.append(time.perf_counter() - t0)
+    per = [1e6 * t / STEP_BATCH / STEP_REPEATS for t in times]
+    return {"mode": mode, "median_us": float(np.median(per)), "min_us": min(per), "max_us": max(per),
+            "compile_s": compile_s, "mflop": flops / 1e6}
+
+
+def _run_worker(args: list[str]):
+    out = subprocess.run([sys.executable, __file__, "--worker", *args], check=True, stdout=subprocess.PIPE, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--gait", default="trot")
+    ap.add_argument("--batches", default="64,256,1024")
+    ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker:
+        kind, *rest = args.worker
+        if kind == "throughput":
+            result = worker_throughput(rest[0], rest[1], [int(b) for b in rest[2].split(",")])
+        else:
+            result = worker_step(rest[0], rest[1])
+        print(json.dumps(result))
+        return 0
+
+    from benchmarks import _machine
+
+    started = time.strftime("%Y-%m-%d %H:%M %Z")
+    batches = [int(b) for b in args.batches.split(",")]
+    rows = []
+    for mode in MODES:
+        todo = [b for b in batches if mode != "vmap" or b <= VMAP_MAX_BATCH]
+        print(f"[batched] {args.gait} {mode} {todo}", file=sys.stderr, flush=True)
+        rows += _run_worker(["throughput", args.gait, mode, ",".join(map(str, todo))])
+    steps = []
+    for mode in ("one at a time", "lock step, branched", "lock step, branch-free"):
+        print(f"[batched] step cost: {mode}", file=sys.stderr, flush=True)
+        steps.append(_run_worker(["step", args.gait, mode]))
+
+    info = _machine.machine_info()
+    by = {(r["mode"], r["batch"]): r for r in rows}
+    table = ["| batch | mode | compile s | solves/s (median) | min–max | mean iterations | slowest member | "
+             "converged | ÷ `lax.map` |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for n in batches:
+        base = by[("map", n)]
+        for mode in MODES:
+            r = by.get((mode, n))
+            if r is None:
+                continue
+            rate = n / r["median_s"]
+            dev = max(abs(a - b) / max(abs(b), 1.0) for a, b in zip(r["objective"], base["objective"]))
+            table.append(f"| {n} | {LABELS[mode]} | {r['compile_s']:.0f} | {rate:,.0f} | {min(r['rates']):,.0f}–"
+                         f"{max(r['rates']):,.0f} | {r['mean_iterations']:.2f} | {r['max_iterations']} | "
+                         f"{r['converged']}/{n} | {rate / (n / base['median_s']):.2f} (objectives ≤ {dev:.0e} apart) |")
+    step_table = ["| iteration | µs per member (median) | min–max | XLA MFLOP per member | compile s |",
+                  "| --- | --- | --- | --- | --- |"]
+    for s in steps:
+        step_table.append(f"| {s['mode']} | {s['median_us']:.0f} | {s['min_us']:.0f}–{s['max_us']:.0f} | "
+                          f"{s['mflop']:.2f} | {s['compile_s']:.0f} |")
+    lines = ["# Batched solves: one at a time, queued lock step, whole batch", "",
+             f"Written by `{info['script']}` on {started}, commit `{info['git_commit']}` (git describe --always "
+             "--dirty). Do not edit by hand.", "", _machine.machine_table(info), "",
+             f"{args.gait}, N = 2, K = 4, float64, perturbed problems from the case-D seed, one process using "
+             f"every core it is given; solves/s from {REPEATS} timed calls after a compiling one (compile = first "
+             "call less the median). Converged: status `SUCCESS` (tolerances 1e-6). The last column: throughput "
+             "over `lax.map`'s on the same problems, and how far the objectives are from its.", "",
+             *table, "",
+             f"Cost of one iteration per member ({STEP_BATCH} different problems at their starting point, each "
+             f"iteration repeated {STEP_REPEATS} times, this process pinned to one core; XLA's own operation count of "
+             "the compiled program, per member and iteration; compile: `lower(...).compile()`):", "", *step_table]
+    _machine.write_section(ROOT / "benchmarks" / "RESULTS.md", "batched", "\n".join(lines))
+    doc = [f"From `benchmarks/batched.py` at commit `{info['git_commit']}` ({started}; machine, versions and "
+           "settings: the `batched` section of `benchmarks/RESULTS.md`):", "", *table, "", *step_table]
+    _machine.write_section(ROOT / "docs" / "solver.md", "batched", "\n".join(doc))
+    print("\n".join(table + [""] + step_table))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
