@@ -43,7 +43,7 @@ MODES = {"map": 1, "queue": "queue", "vmap": None}
 LABELS = {"map": "`lax.map`, one at a time (`chunk=1`)", "queue": "queued lock step, 64 slots (`chunk=\"queue\"`)",
           "vmap": "whole batch in lock step (`chunk=None`)"}
 VMAP_MAX_BATCH = 256  # the whole-batch mode pays the slowest member's iterations for every member
-REPEATS = 3
+REPEATS = 5
 STEP_BATCH, STEP_REPEATS = 64, 5
 
 
@@ -119,9 +119,21 @@ def worker_step(gait: str, mode: str) -> dict:
     t0 = time.perf_counter()
     f = f.lower(st, P, lay, prox).compile()
     compile_s = time.perf_counter() - t0
-    cost = f.cost_analysis()
+
+    # XLA's operation count of one bare iteration (no loop around it: a loop body is counted
+    # once whatever its trip count), one member or the batch in lock step, per member.
+    def bare(state, p, ll, xx):
+        return _interior_point.step(state, p, ll, options, options.max_iterations, xx, branch_free=branch_free)
+
+    def first(tree):
+        return jax.tree_util.tree_map(lambda a: a[0], tree)
+
+    if mode == "one at a time":
+        cost = jax.jit(bare).lower(first(st), first(P), first(lay), first(prox)).cost_analysis()
+    else:
+        cost = jax.jit(jax.vmap(bare)).lower(st, P, lay, prox).cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    flops = float(cost.get("flops", float("nan"))) / STEP_BATCH / STEP_REPEATS
+    flops = float(cost.get("flops", float("nan"))) / (1 if mode == "one at a time" else STEP_BATCH)
     jax.block_until_ready(f(st, P, lay, prox))
     times = []
     for _ in range(REPEATS):
@@ -196,8 +208,9 @@ def main(argv=None) -> int:
              "over `lax.map`'s on the same problems, and how far the objectives are from its.", "",
              *table, "",
              f"Cost of one iteration per member ({STEP_BATCH} different problems at their starting point, each "
-             f"iteration repeated {STEP_REPEATS} times, this process pinned to one core; XLA's own operation count of "
-             "the compiled program, per member and iteration; compile: `lower(...).compile()`):", "", *step_table]
+             f"iteration repeated {STEP_REPEATS} times, this process pinned to one core; XLA's operation count of one "
+             "bare iteration as lowered (a `while_loop` body, the branched line search's, counted once), per "
+             "member; compile: `lower(...).compile()`):", "", *step_table]
     _machine.write_section(ROOT / "benchmarks" / "RESULTS.md", "batched", "\n".join(lines))
     doc = [f"From `benchmarks/batched.py` at commit `{info['git_commit']}` ({started}; machine, versions and "
            "settings: the `batched` section of `benchmarks/RESULTS.md`):", "", *table, "", *step_table]
