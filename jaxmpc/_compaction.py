@@ -1,9 +1,8 @@
 """A batch of interior-point solves in a fixed number of slots, refilled from a queue as members converge.
 
 A vmapped ``while_loop`` runs every member for as many iterations as the
-slowest one: at batch 256 one member at the 50-iteration cap makes the whole
-batch pay 50 iterations against a mean of about 9 (``benchmarks/RESULTS.md``,
-batched-solver section).  Here the batch runs ``W`` members at a time in lock
+slowest one: one member at the iteration cap makes the whole batch pay the
+cap (``benchmarks/batched.py`` measures it).  Here the batch runs ``W`` members at a time in lock
 step, ``every`` iterations per round; after each round the members that
 stopped hand their final iterate to the results and their slots take the next
 problems of the queue.  So a member costs about its own iteration count
@@ -28,8 +27,8 @@ from jaxmpc._solver_types import SolverOptions
 __all__ = ["EVERY", "run_queue"]
 
 #: Iterations per round between refills: a member that stops mid-round idles for the rest of it
-#: (on average about half a round), and each refill costs a gather, a scatter and the new
-#: members' starting points, about a third of an iteration (``benchmarks/batched.py``).
+#: (half a round on average), and each refill costs a gather, a scatter and the new members'
+#: starting points, so rounds are short but not one iteration.
 EVERY = 2
 # The lock-step rounds end once at most width // _TAIL_FRACTION slots are busy and the queue is empty.
 _TAIL_FRACTION = 8
