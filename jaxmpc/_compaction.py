@@ -11,8 +11,11 @@ batch.
 
 Each member's iterates depend only on its own data (the iteration is masked
 per member and nothing is reduced across the batch), so its result does not
-depend on the batch it ran in, on its place in the queue or on its slot
-(``tests/test_solver.py``).
+depend on the batch it ran in, on its place in the queue or on its slot: bit
+for bit while it runs in lock step at one width (``tests/test_solver.py``).
+The members that finish one at a time run the branched iteration unbatched,
+which takes the same decisions on the same numbers; there the result can
+differ from a lock-step one by round-off.
 """
 
 from __future__ import annotations

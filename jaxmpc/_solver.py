@@ -55,7 +55,7 @@ def solve_batch(problem: Problem, options: SolverOptions = SolverOptions(), init
 
     Pure JAX like :func:`solve` (jit with ``options`` and ``slots`` static);
     each member's result is the one :func:`solve` would give it under ``vmap``
-    and does not depend on the batch (:mod:`jaxmpc._compaction`).  Reverse
+    (to round-off) and does not depend on the batch (:mod:`jaxmpc._compaction`).  Reverse
     mode differentiates at each member's solution.
 
     Args:

@@ -247,7 +247,8 @@ def test_solve_problem_results_do_not_depend_on_chunk(chunked):
 
 @pytest.fixture(scope="module")
 def queued():
-    """``solve_batch`` with two slots: every batch below runs the same two-wide lock step."""
+    """``solve_batch`` with two slots: every batch below runs the same two-wide lock step (at two
+    slots no member is left to finish alone)."""
     return jax.jit(lambda p, i: jaxmpc.solve_batch(p, CAPPED, i, slots=2))
 
 
