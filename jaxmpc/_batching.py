@@ -11,10 +11,11 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-__all__ = ["QUEUE_SLOTS", "Queue", "batch_chunk", "map_batch"]
+__all__ = ["QUEUE_SLOTS", "Queue", "batch_chunk", "map_batch", "select_members"]
 
 #: Members iterated in lock step by ``chunk="queue"`` (:mod:`jaxmpc._compaction`).
 QUEUE_SLOTS = 64
@@ -59,3 +60,8 @@ def map_batch(fn, xs, chunk: int):
     if chunk >= size and chunk > 1:
         return jax.vmap(fn)(xs)
     return lax.map(fn, xs, batch_size=None if chunk == 1 else chunk)
+
+
+def select_members(mask, a, b):
+    """Member by member (leading axis) of two pytrees of batches: ``a`` where ``mask`` holds, else ``b``."""
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(mask.reshape((-1,) + (1,) * (x.ndim - 1)), x, y), a, b)

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from jaxmpc._batching import select_members
 from jaxmpc._interior_point import State, initial_state, proximal_weights, step
 from jaxmpc._solver_types import SolverOptions
 
@@ -94,8 +95,7 @@ def run_queue(z0, problem, lay, options: SolverOptions, slots: int, active=None,
         new_pos = jnp.where(new_pos < n_active, new_pos, jnp.where(finished, n, new_pos)).astype(jnp.int32)
         refill = finished & (new_pos < n)
         fresh = _take(start, member(new_pos))
-        st = jax.tree_util.tree_map(
-            lambda a, b: jnp.where(refill.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), fresh, st)
+        st = select_members(refill, fresh, st)
         return new_pos, st, res, nxt + jnp.sum(refill).astype(jnp.int32)
 
     # Lock step while the queue lasts and more than ``tail`` slots are busy; the last few

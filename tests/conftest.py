@@ -8,6 +8,8 @@ import jax
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
+import gc  # noqa: E402
+import os  # noqa: E402
 import pathlib  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -29,3 +31,28 @@ def reference():
             return {k: d[k] for k in d.files}
 
     return load
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _compilation_cache_of_the_session(tmp_path_factory):
+    """The command line's persistent compilation cache (on by default, in the user's cache folder)
+    goes to a folder of this test session: tests that call ``main`` never write into the user's."""
+    if "JAXMPC_CACHE_DIR" not in os.environ:
+        os.environ["JAXMPC_CACHE_DIR"] = str(tmp_path_factory.mktemp("jaxmpc_cache"))
+    yield
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _release_compiled_programs():
+    """Drop every compiled program when a test module ends.
+
+    Each program XLA compiles for the CPU keeps its machine code in memory
+    mappings of its own until it is freed; one process running the whole suite
+    would otherwise hold every program of every module and reach the kernel's
+    limit on mappings per process (``vm.max_map_count``, 65,530 by default),
+    where the next compile aborts the process.  Programs are shared within a
+    module (module-scoped fixtures), not across modules.
+    """
+    yield
+    jax.clear_caches()
+    gc.collect()

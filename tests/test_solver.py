@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import jaxmpc
-from jaxmpc import _condensed, _interior_point, _layout, _rollout
+from jaxmpc import _batching, _condensed, _interior_point, _layout, _rollout
 from jaxmpc._problem import arm_lag_of
 
 # IPOPT solved the references to its tolerance 1e-6; the issue's bounds.
@@ -172,8 +172,8 @@ def test_layout_overflow_is_reported(solve8):
 
 
 # One batch of six, solved by solve_problem with chunk = 1 (lax.map of single solves)
-# and None (one vmap): two compiled programs
-# shared by the tests of statuses, chunking and initial guesses below.
+# and None (one vmap), and by solve_batch at two slots (the queue, with its gradient):
+# three compiled programs shared by the tests of statuses, chunking, queues and initial guesses below.
 # A cap of 13 iterations (measured): the trots converge in 5–6 from the default seed
 # and in 11 from Table III's case-B seed; the fast turning bound needs 16, so it alone
 # stops at the cap.  The stand has 32 stance slots, T8 allows 16.
@@ -191,7 +191,8 @@ def _default_guess(p):
 
 
 @pytest.fixture(scope="module")
-def chunked():
+def six():
+    """The six problems of the chunked batch and their guesses."""
     problems = [
         jaxmpc.scenario_problem("trot", 1.0, 0.0, phase_index=0, seed=1),
         jaxmpc.scenario_problem("bound", 2.5, 1.5, phase_index=0, seed=3),  # needs 16 iterations
@@ -202,8 +203,41 @@ def chunked():
     ]
     guesses = [_default_guess(p) for p in problems]
     guesses[3] = jaxmpc.Guess(*jaxmpc.seed_guess(problems[3], forces=True, footholds=False))
+    return problems, guesses
+
+
+def _queued_loss(x0, problems, init, active, c_u):
+    """The batch's objectives plus a linear functional of its forces, solved by ``solve_batch``
+    at two slots (no member is left to finish alone)."""
+    sol = jaxmpc.solve_batch(problems._replace(x0=x0), CAPPED, init, slots=2, active=active)
+    return jnp.sum(sol.objective) + jnp.sum(c_u * sol.U), sol
+
+
+@pytest.fixture(scope="module")
+def queued(six):
+    """One compiled program for every queue test: ``solve_batch`` over six members and its
+    gradient in x̂_0; ``run(order, active)`` solves the six in that order."""
+    problems, guesses = six
+    value_and_grad = jax.jit(jax.value_and_grad(_queued_loss, has_aux=True))
+    c_u = jnp.asarray(np.random.default_rng(5).normal(size=(len(problems),) + problems[0].uref.shape)) * 0.01
+
+    def run(order=range(len(problems)), active=None):
+        order = list(order)
+        batch, init = stack([problems[k] for k in order]), stack([guesses[k] for k in order])
+        active = jnp.ones(len(order), bool) if active is None else jnp.asarray(active)
+        (_, sol), grad = value_and_grad(batch.x0, batch, init, active, c_u[jnp.asarray(order)])
+        return sol, grad
+
+    return run, c_u, run()
+
+
+@pytest.fixture(scope="module")
+def chunked(six, queued):
+    problems, guesses = six
     batch, init = stack(problems), stack(guesses)
-    return problems, guesses, {c: jaxmpc.solve_problem(batch, CAPPED, init, chunk=c) for c in CHUNKS}
+    sols = {c: jaxmpc.solve_problem(batch, CAPPED, init, chunk=c) for c in CHUNKS if c != "queue"}
+    sols["queue"] = queued[2][0]
+    return problems, guesses, sols
 
 
 def test_statuses_are_per_member(chunked, solve8):
@@ -245,44 +279,55 @@ def test_solve_problem_results_do_not_depend_on_chunk(chunked):
         np.testing.assert_allclose(np.asarray(sol.objective), np.asarray(ref.objective), rtol=CHUNK_TOL)
 
 
-@pytest.fixture(scope="module")
-def queued():
-    """``solve_batch`` with two slots: every batch below runs the same two-wide lock step (at two
-    slots no member is left to finish alone)."""
-    return jax.jit(lambda p, i: jaxmpc.solve_batch(p, CAPPED, i, slots=2))
+def test_queue_resolves_to_slots():
+    """``chunk="queue"`` is the queue at 64 slots, or the whole batch when it is smaller
+    (``solve_problem`` hands it to ``solve_batch``, the program the tests here compile)."""
+    assert _batching.batch_chunk("queue", 1000) == _batching.Queue(64)
+    assert _batching.batch_chunk("queue", 6) == _batching.Queue(6)
 
 
-def test_queued_member_does_not_depend_on_its_batch(chunked, queued):
-    """A member's result is the same bit for bit whether it is solved among the six problems
-    of ``chunked`` or among three others in another order and slot (the capped bound member
-    holds a slot for 13 iterations in the first batch, the overflowing stand one in neither)."""
-    problems, guesses, _ = chunked
-    first = queued(stack(problems), stack(guesses))
-    order = [4, 1, 0]
-    sol = queued(stack([problems[k] for k in order]), stack([guesses[k] for k in order]))
-    for j, k in enumerate(order):
-        for name in ("X", "U", "objective", "iterations", "status", "stationarity"):
-            np.testing.assert_array_equal(np.asarray(getattr(sol, name)[j]), np.asarray(getattr(first, name)[k]),
-                                          err_msg=f"{name} of member {k}")
+def test_queued_member_does_not_depend_on_its_batch(queued):
+    """A member's result is the same bit for bit whichever slot it runs in and whichever members
+    run beside it: the six in another order (the capped bound member holds a slot for 13
+    iterations in both, the overflowing stand one), and with a member left out."""
+    run, _, (first, _) = queued
+    order = [4, 1, 0, 5, 3, 2]
+    permuted, _ = run(order)
+    left_out, _ = run(active=[True] * 4 + [False, True])
+    for sol, pairs in ((permuted, list(enumerate(order))), (left_out, [(k, k) for k in (0, 1, 2, 3, 5)])):
+        for j, k in pairs:
+            for name in ("X", "U", "objective", "iterations", "status", "stationarity"):
+                np.testing.assert_array_equal(np.asarray(getattr(sol, name)[j]), np.asarray(getattr(first, name)[k]),
+                                              err_msg=f"{name} of member {k}")
 
 
-def test_queued_solve_skips_inactive_members_and_differentiates_at_the_solution(chunked):
-    """``active=False`` members are not iterated; the gradient through ``solve_batch`` is the one
-    through ``vmap(solve)`` (both implicit, at each member's solution)."""
-    problems, guesses, _ = chunked
-    batch = stack([problems[0], problems[4], problems[5]])
-    sol = jaxmpc.solve_batch(batch, CAPPED, slots=2, active=jnp.array([True, False, True]))
-    assert np.asarray(sol.iterations).tolist()[1] == 0
-    assert int(sol.status[1]) == jaxmpc.Status.MAX_ITERATIONS and int(sol.status[0]) == 0
+def test_queued_solve_skips_inactive_members(queued):
+    """``active=False`` members are not iterated: 0 iterations, ``MAX_ITERATIONS``, zero gradient."""
+    run, _, _ = queued
+    sol, grad = run(active=[True] * 4 + [False, True])
+    assert int(sol.iterations[4]) == 0 and int(sol.status[4]) == jaxmpc.Status.MAX_ITERATIONS
+    assert [jaxmpc.Status(int(k)) for k in np.asarray(sol.status)][:4] == BATCH_STATUS[:4]
+    assert not np.any(np.asarray(grad[4]))
 
-    def loss(x0, solver):
-        return jnp.sum(solver(batch._replace(x0=x0)).objective)
 
-    queued = jax.jit(jax.grad(lambda x0: loss(x0, lambda p: jaxmpc.solve_batch(p, T8, slots=2))))(batch.x0)
-    mapped = jax.jit(jax.grad(lambda x0: loss(x0, jax.vmap(lambda p: jaxmpc.solve(p, T8)))))(batch.x0)
-    assert np.all(np.isfinite(np.asarray(queued))) and float(jnp.max(jnp.abs(queued))) > 0
-    scale = float(jnp.max(jnp.abs(mapped)))
-    np.testing.assert_allclose(np.asarray(queued), np.asarray(mapped), rtol=1e-8, atol=1e-8 * scale)
+def test_queued_gradient_is_each_members_implicit_gradient(six, queued):
+    """The gradient through ``solve_batch`` is, member by member, the one through ``solve`` alone
+    (both implicit, at the member's solution); the capped and the overflowing members have none."""
+    problems, guesses = six
+    _, c_u, (sol, grad) = queued
+
+    def single(x0, p, init, c):
+        s = jaxmpc.solve(p._replace(x0=x0), T8, init)
+        return s.objective + jnp.sum(c * s.U)
+
+    single_grad = jax.jit(jax.grad(single))
+    for k in (0, 3, 4, 5):
+        ref = single_grad(problems[k].x0, problems[k], guesses[k], c_u[k])
+        assert float(jnp.max(jnp.abs(ref))) > 0
+        np.testing.assert_allclose(np.asarray(grad[k]), np.asarray(ref), rtol=1e-8,
+                                   atol=1e-8 * float(jnp.max(jnp.abs(ref))), err_msg=f"member {k}")
+    assert not np.any(np.asarray(grad[1])) and not np.any(np.asarray(grad[2]))
+    assert np.all(np.isfinite(np.asarray(grad)))
 
 
 def test_initial_guess_is_used(chunked, solve8):
