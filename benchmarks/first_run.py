@@ -5,7 +5,7 @@
 Runs README's ``jaxmpc run --gait trot --speed 1.0 --duration 5 --push
 2.0:-23.1,8.25,0`` twice in fresh processes with a new, empty
 ``JAXMPC_CACHE_DIR``, timed from launch to exit (imports, compiling,
-simulating, the per-solve timing pass, plots and the GIF), three times each
+simulating, plots and the GIF), three times each
 pair.  Writes the ``first_run`` section of ``benchmarks/RESULTS.md`` and the
 figures in README's quick start.
 """

@@ -180,6 +180,8 @@ def _add_run(sub) -> None:
                         "default Table I")
     p.add_argument("--out", default="out", help="output folder (this run's files in it are replaced)")
     p.add_argument("--no-gif", action="store_true", help="skip the animation")
+    p.add_argument("--time-solves", action="store_true",
+                   help="afterwards time every solve again, alone, for solve_ms in the summary (a second pass)")
 
 
 # What `jaxmpc run` writes into its folder: a new run first removes them (no stale GIF beside a new summary).
@@ -297,8 +299,9 @@ def _cmd_run(args) -> int:
           f"{args.lever_arm} lever arm, ω measured as {args.angular_rate} rates", flush=True)
     with _stage("compiling and simulating (compiled programs are cached for the next run)", bar=True):
         rollout = simulate(scenario, config, progress=sys.stderr.isatty())
-    with _stage(f"timing each of the {int(rollout.stats.solves)} solves again, alone"):
-        rollout = rollout._replace(solve_seconds=time_solves(scenario, rollout, config))
+    if args.time_solves:
+        with _stage(f"timing each of the {int(rollout.stats.solves)} solves again, alone"):
+            rollout = rollout._replace(solve_seconds=time_solves(scenario, rollout, config))
     s = json_ready(summary(rollout))
     s["pushes"] = _applied_pushes(rollout, pushes)
     for p in s["pushes"]:
@@ -313,6 +316,8 @@ def _cmd_run(args) -> int:
         if key == "pushes":
             value = "; ".join(f"{p['impulse']} N s at {p['time']} s (applied at {p['applied_at']})"
                               for p in value) or "none"
+        elif key == "solve_ms" and value["source"] == "none":
+            value = "not timed (--time-solves times each solve again, alone)"
         elif isinstance(value, dict):
             value = ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in value.items())
         elif isinstance(value, float):
@@ -498,8 +503,9 @@ def _use_compilation_cache(jax) -> None:
     except OSError:
         return  # an unwritable cache only costs compile time
     jax.config.update("jax_compilation_cache_dir", path)
-    # Everything but trivial programs: the solver and the loop take seconds to compile.
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    # Every program, small ones included: a warm run then compiles nothing (the dozens of
+    # small programs that size the loop would cost more than loading them).
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 def _exit_on_interrupt(command: str) -> None:

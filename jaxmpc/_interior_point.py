@@ -217,6 +217,20 @@ def _max_step(v, dv):
     return jnp.minimum(1.0, jnp.min(ratio))
 
 
+def _exact_is_good(exact_ok, d_exact: Direction, k_exact):
+    """The exact direction is taken without trying Gauss–Newton: it factorised, its fraction-to-the-
+    boundary step is not cut short and the line search kept most of it."""
+    return exact_ok & (d_exact.primal_step >= _EXACT_MIN_STEP) & (k_exact < _EXACT_MAX_BACKTRACK)
+
+
+def _choose(exact_ok, good, d_exact: Direction, k_exact, d_gn: Direction, k_gn):
+    """``(direction, line-search index, exact?)``: the exact direction where it is good, else the one
+    whose accepted step is longer (the branched and the branch-free iterations make the same choice)."""
+    exact = good | (exact_ok & (d_exact.primal_step * _BACKTRACK ** k_exact >= d_gn.primal_step * _BACKTRACK ** k_gn))
+    pick = lambda a, b: jnp.where(exact, a, b)  # noqa: E731
+    return jax.tree_util.tree_map(pick, d_exact, d_gn), pick(k_exact, k_gn), exact
+
+
 def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, max_iter: int, prox,
          branch_free: bool = False) -> State:
     """One interior-point iteration; ``prox`` is :func:`proximal_weights` (constant, computed once by ``run``).
@@ -313,8 +327,10 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
         def next_candidate(c):
             return c[0] + 1, acceptable(alphas[c[0] + 1])
 
-        k_ls, _ = lax.while_loop(untried, next_candidate, (jnp.zeros((), jnp.int32), acceptable(alphas[0])))
-        return k_ls
+        # From index −1, so that the first candidate is tried inside the loop: the trial
+        # point's evaluation is traced once, not twice.
+        k_ls, _ = lax.while_loop(untried, next_candidate, (jnp.full((), -1, jnp.int32), jnp.asarray(False)))
+        return jnp.maximum(k_ls, 0)
 
     def ladder(d):
         """Index of the first acceptable candidate step (the last one if none is), all candidates evaluated at once."""
@@ -332,18 +348,12 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
         second = lambda t: jax.tree_util.tree_map(lambda a: a[1], t)  # noqa: E731
         # The selections of the branched version below, as arithmetic.
         d_exact, k_exact = first(dirs), ks[0]
-        good = exact_ok & (d_exact.primal_step >= _EXACT_MIN_STEP) & (k_exact < _EXACT_MAX_BACKTRACK)
-        d_gn, k_gn = second(dirs), ks[1]
-        exact = good | (exact_ok & (d_exact.primal_step * _BACKTRACK ** k_exact
-                                    >= d_gn.primal_step * _BACKTRACK ** k_gn))
-        pick = lambda a, b: jnp.where(exact, a, b)  # noqa: E731
-        d, k_ls = jax.tree_util.tree_map(pick, d_exact, d_gn), pick(k_exact, k_gn)
+        d, k_ls, exact = _choose(exact_ok, _exact_is_good(exact_ok, d_exact, k_exact), d_exact, k_exact,
+                                 second(dirs), ks[1])
     elif options.unrolled:  # reverse-differentiated: all candidates at once
         L, exact = _factor_differentiable(newton_matrices(der, s, lam, var_mask, prox), s.dtype)
         d = direction(L, _linalg.cho_solve)
-        acceptable, alphas = acceptance(d)
-        ok = jax.vmap(acceptable)(alphas)
-        k_ls = jnp.where(jnp.any(ok), jnp.argmax(ok), _LINE_SEARCH_STEPS - 1)
+        k_ls = ladder(d)
     else:
         mats = newton_matrices(der, s, lam, var_mask, prox)
         f_exact = _linalg.factor(mats.exact())
@@ -368,12 +378,9 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
         # Real branches when solved one at a time; under vmap both sides of each run, so
         # each direction is computed once.
         d_exact, k_exact = lax.cond(exact_ok, along(lambda: f_exact), skipped, None)
-        good = exact_ok & (d_exact.primal_step >= _EXACT_MIN_STEP) & (k_exact < _EXACT_MAX_BACKTRACK)
+        good = _exact_is_good(exact_ok, d_exact, k_exact)
         d_gn, k_gn = lax.cond(good, skipped, along(lambda: _linalg.factor(mats.gauss_newton())), None)
-        exact = good | (exact_ok & (d_exact.primal_step * _BACKTRACK ** k_exact
-                                    >= d_gn.primal_step * _BACKTRACK ** k_gn))
-        pick = lambda a, b: jnp.where(exact, a, b)  # noqa: E731
-        d, k_ls = jax.tree_util.tree_map(pick, d_exact, d_gn), pick(k_exact, k_gn)
+        d, k_ls, exact = _choose(exact_ok, good, d_exact, k_exact, d_gn, k_gn)
     dz, ds, dl, ap, ad = d.dz, d.ds, d.dl, d.primal_step, d.dual_step
     ap = ap * _BACKTRACK ** k_ls.astype(z.dtype)
     lam_new = jnp.where(con_mask, lam + ad * dl, 0.0)

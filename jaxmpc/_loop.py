@@ -49,14 +49,14 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxmpc._batching import Queue, map_batch
+from jaxmpc._batching import Queue, map_batch, select_members
 from jaxmpc._gaits import GaitTable, horizon
 from jaxmpc._params import Weights, hip_offsets
 from jaxmpc._problem import Problem, build_problem_traced, seed_guess
 from jaxmpc._rotations import rot_to_euler, rotate_xy, safe_norm
 from jaxmpc._scenario import TIME_TOL, LoopConfig, PhaseRecord, Rollout, RolloutStats, Scenario
 from jaxmpc._simulator import TruthState, apply_push, measure, simulate_division
-from jaxmpc._solver import solve, solve_batch
+from jaxmpc._solver import idle_solution, solve, solve_batch
 from jaxmpc._solver_types import Guess, Solution, Status
 
 __all__ = ["PhaseSolve", "build_phase_problem", "closed_loop", "closed_loop_batch", "finish_loop", "initial_guess",
@@ -152,10 +152,7 @@ class PhaseSolve(NamedTuple):
 
 def _idle_solution(problem: Problem, init: Guess, config: LoopConfig) -> Solution:
     """What a rollout that is not running gets instead of a solve: the reference plan, zero statistics."""
-    shapes = jax.eval_shape(lambda: solve(problem, config.solver, init))
-    zeros = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
-    ref = reference_plan(problem)
-    return zeros._replace(X=ref.X, U=ref.U, status=jnp.asarray(Status.SUCCESS, zeros.status.dtype))
+    return idle_solution(problem, config.solver, init, reference_plan(problem))
 
 
 def _solve_phase(problem: Problem, init: Guess, running, config: LoopConfig) -> PhaseSolve:
@@ -178,8 +175,7 @@ def _solve_phases(problem: Problem, init: Guess, running, config: LoopConfig, ch
         return map_batch(lambda a: _solve_phase(*a, config=config), (problem, init, running), chunk)
     sol = solve_batch(problem, config.solver, init, slots=chunk.slots, active=running)
     idle = jax.vmap(lambda p, i: _idle_solution(p, i, config))(problem, init)
-    sol = jax.tree_util.tree_map(lambda a, b: jnp.where(running.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
-                                 sol, idle)
+    sol = select_members(running, sol, idle)
     return jax.vmap(lambda s, p: _phase_plan(s, p, config))(sol, problem)
 
 

@@ -320,10 +320,10 @@ def animate_rollout(rollout, path, *, index=None, params: Params | None = None, 
     # The artists are made once and moved every frame (clearing and redrawing the 3-D
     # axes per frame took most of a quick-start run).
     _, edges = _box_edges(np.zeros(3), np.eye(3), length, width, body_height)
-    box = [ax.plot([], [], [], color="k", lw=1.2)[0] for _ in edges]
+    box = ax.plot([], [], [], color="k", lw=1.2)[0]  # all twelve edges, NaN-separated: one artist
     legs = [ax.plot([], [], [], color=_LEG_COLORS[j], lw=2)[0] for j in range(4)]
     feet = [ax.plot([], [], [], "o", color=_LEG_COLORS[j], ms=3)[0] for j in range(4)]
-    arrows = [ax.plot([], [], [], color="m", lw=1.5)[0] for _ in range(4)]
+    arrows = ax.plot([], [], [], color="m", lw=1.5)[0]  # the four force arrows, one artist
     # The camera follows the body: axes fixed in a frame that moves with its horizontal
     # position (fixed limits also keep the ticks from being recomputed every frame).
     span = 0.7
@@ -341,6 +341,11 @@ def animate_rollout(rollout, path, *, index=None, params: Params | None = None, 
     def segment(line, a, b):
         line.set_data_3d([a[0], b[0]], [a[1], b[1]], [a[2], b[2]])
 
+    def segments(line, pairs):
+        """Many segments as one line: ``a b NaN`` per segment (the line breaks at the NaNs)."""
+        pts = np.array([p for a, b in pairs for p in (a, b, np.full(3, np.nan))]).reshape(-1, 3)
+        line.set_data_3d(pts[:, 0], pts[:, 1], pts[:, 2])
+
     def draw(i):
         n, k = frames[i]
         p = np.asarray(log.states.p[n, k])
@@ -348,8 +353,7 @@ def animate_rollout(rollout, path, *, index=None, params: Params | None = None, 
         p = p - centre
         R = rotations[i]
         world, _ = _box_edges(p, R, length, width, body_height)
-        for line, (a, b) in zip(box, edges):
-            segment(line, world[a], world[b])
+        segments(box, [(world[a], world[b]) for a, b in edges])
         hips = p[None, :] + hips_b @ R.T
         contact = np.asarray(log.contact[n], dtype=bool)
         foot = np.asarray(log.footholds[n]) - centre[None, :]
@@ -359,26 +363,40 @@ def animate_rollout(rollout, path, *, index=None, params: Params | None = None, 
                 segment(legs[j], hips[j], foot[j])
                 legs[j].set_linestyle("-")
                 feet[j].set_data_3d([foot[j][0]], [foot[j][1]], [foot[j][2]])
-                segment(arrows[j], foot[j], foot[j] + forces[j] * force_scale)
             else:
                 segment(legs[j], hips[j], hips[j] - np.array([0.0, 0.0, 0.2]))
                 legs[j].set_linestyle(":")
                 feet[j].set_data_3d([], [], [])
-                arrows[j].set_data_3d([], [], [])
+        segments(arrows, [(foot[j], foot[j] + forces[j] * force_scale) for j in range(4) if contact[j]])
         title.set_text(f"t = {times[i]:.2f} s ({pace})")
         return ()
 
-    # One draw per frame straight into Pillow (matplotlib's FuncAnimation + PillowWriter draws
-    # every frame twice); the GIF is written to a temporary name and renamed.
+    # The axes do not move (the camera follows the body), so they are drawn once: each
+    # frame restores that background and draws only the moving lines and the title
+    # over it (redrawing the 3-D axes, their panes, ticks and labels was most of the
+    # time of a quick-start run).  Frames go straight into Pillow, all on the first
+    # frame's palette.
     from PIL import Image
 
     fig.set_dpi(dpi)
-    images = []
+    moving = [box, *legs, *feet, arrows, title]
+    for artist in moving:
+        artist.set_animated(True)  # left out of the background
+    draw(0)
+    fig.canvas.draw()  # the background, and the 3-D projection the moving lines are drawn with
+    background = fig.canvas.copy_from_bbox(fig.bbox)
+    images, palette = [], None
     for i in range(len(frames)):
         draw(i)
-        fig.canvas.draw()
-        images.append(Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3]).convert(
-            "P", palette=Image.Palette.ADAPTIVE))
+        fig.canvas.restore_region(background)
+        for artist in moving:
+            ax.draw_artist(artist)
+        frame = Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3])
+        if palette is None:
+            palette = frame.convert("P", palette=Image.Palette.ADAPTIVE)
+            images.append(palette)
+        else:
+            images.append(frame.quantize(palette=palette, dither=Image.Dither.NONE))
     path = os.fspath(path)
     atomic_write(path, lambda fh: images[0].save(fh, format="GIF", save_all=True, append_images=images[1:],
                                                  duration=frame_ms, loop=0))

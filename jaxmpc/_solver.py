@@ -26,7 +26,7 @@ from jaxmpc._rollout import decode
 from jaxmpc._solver_types import Guess, Solution, SolverOptions, Status
 from jaxmpc._validation import check_array, check_type
 
-__all__ = ["solve", "solve_batch", "solve_jit", "solve_problem"]
+__all__ = ["idle_solution", "solve", "solve_batch", "solve_jit", "solve_problem"]
 
 
 def solve(problem: Problem, options: SolverOptions = SolverOptions(), init: Guess | None = None) -> Solution:
@@ -111,6 +111,23 @@ def _finish(state, problem: Problem, lay, options: SolverOptions) -> Solution:
                     violation=max_violation(problem, X, U), stationarity=state.stationarity,
                     complementarity=state.complementarity, status=status, friction_multiplier=lam_f,
                     reach_multiplier=lam_r, z=state.z)
+
+
+def idle_solution(problem: Problem, options: SolverOptions, init: Guess | None, plan: Guess) -> Solution:
+    """A :class:`Solution` of the shapes and dtypes :func:`solve` gives, for a problem left unsolved.
+
+    ``plan`` as ``X`` and ``U``, zero statistics and multipliers, status
+    ``SUCCESS`` (nothing failed).  Only the layout and the encoding are traced,
+    not the solver (the closed loop's other branch already traces it once).
+    """
+    T = problem.dt.shape[0]
+    _, z0 = jax.eval_shape(lambda: _start(problem, options, init))
+    dtype = plan.X.dtype
+    zero = jnp.zeros((), dtype)
+    return Solution(X=plan.X, U=plan.U, objective=zero, iterations=jnp.zeros((), jnp.int32), violation=zero,
+                    stationarity=jnp.zeros((), z0.dtype), complementarity=jnp.zeros((), z0.dtype),
+                    status=jnp.asarray(Status.SUCCESS, jnp.int32), friction_multiplier=jnp.zeros((T, 4, 4), dtype),
+                    reach_multiplier=jnp.zeros((T, 4), dtype), z=jnp.zeros(z0.shape, z0.dtype))
 
 
 #: :func:`solve` compiled with ``options`` static: shared by every caller that solves one problem at a time.

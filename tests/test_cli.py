@@ -7,19 +7,33 @@ import pytest
 from jaxmpc._cli import main
 
 
+RUN = ["run", "--gait", "trot", "--speed", "0.5", "--duration", "1.5", "--push", "0.5:-5,2,0"]
+
+
 def test_run_writes_summary_plots_and_gif(tmp_path, capsys):
     out = tmp_path / "run"
-    assert main(["run", "--gait", "trot", "--speed", "0.5", "--duration", "1.5", "--push", "0.5:-5,2,0",
-                 "--out", str(out)]) == 0
+    assert main(RUN + ["--time-solves", "--out", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "mean_speed_error" in text and "solve_ms" in text
+    assert "mean_speed_error" in text and "solve_ms" in text and "timing each of the 6 solves" in text
     s = json.loads((out / "summary.json").read_text())
     for key in ("fallen", "mean_speed_error", "max_abs_roll", "max_abs_pitch", "solves", "solve_ms", "iterations",
                 "reach_events"):
         assert key in s, key
     assert s["fallen"] is False and s["solves"] == 6
+    assert s["solve_ms"]["source"] == "per_solve" and 0 < s["solve_ms"]["median"] < 1e3
     for name in ("states.png", "footfalls.png", "animation.gif"):
         assert (out / name).stat().st_size > 1000, name
+
+
+def test_run_times_the_solves_only_when_asked(tmp_path, capsys):
+    """Without ``--time-solves`` there is no second pass, and the summary says the solves were not timed."""
+    out = tmp_path / "run"
+    assert main(RUN + ["--no-gif", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "timing each" not in text and "not timed (--time-solves" in text
+    s = json.loads((out / "summary.json").read_text())
+    assert s["solve_ms"] == {"mean": None, "std": None, "median": None, "source": "none"}
+    assert s["solves"] == 6 and not (out / "animation.gif").exists()
 
 
 @pytest.mark.parametrize("argv, match", [
