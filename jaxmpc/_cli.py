@@ -294,7 +294,7 @@ def _cmd_run(args) -> int:
                               pushes=make_pushes([t for t, _ in pushes], [j for _, j in pushes]) if pushes else None)
     scenario = scenario._replace(model=dataclasses.replace(scenario.model, arm_lag=LEVER_ARMS[args.lever_arm]))
     config = LoopConfig(n_phases=gait.n_phases, divisions=4, duration=args.duration,
-                        angular_rate=args.angular_rate)
+                        angular_rate=args.angular_rate, log_plans=args.time_solves)  # plans: for the timing pass only
     print(f"jaxmpc run: {gait.name} at {args.speed} m/s, yaw rate {args.yaw_rate} rad/s, {args.duration} s, "
           f"{args.lever_arm} lever arm, ω measured as {args.angular_rate} rates", flush=True)
     with _stage("compiling and simulating (compiled programs are cached for the next run)", bar=True):
@@ -503,8 +503,8 @@ def _use_compilation_cache(jax) -> None:
     except OSError:
         return  # an unwritable cache only costs compile time
     jax.config.update("jax_compilation_cache_dir", path)
-    # Every program, small ones included: a warm run then compiles nothing (the dozens of
-    # small programs that size the loop would cost more than loading them).
+    # Every program, small ones included (the dozens of small programs that size the loop,
+    # too), so that a warm run compiles nothing.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 

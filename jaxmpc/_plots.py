@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import to_rgb
 from matplotlib.figure import Figure
 
 from jaxmpc._files import atomic_write, save_figure
@@ -391,12 +392,17 @@ def animate_rollout(rollout, path, *, index=None, params: Params | None = None, 
         fig.canvas.restore_region(background)
         for artist in moving:
             ax.draw_artist(artist)
-        frame = Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3])
+        rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3]
         if palette is None:
-            palette = frame.convert("P", palette=Image.Palette.ADAPTIVE)
-            images.append(palette)
-        else:
-            images.append(frame.quantize(palette=palette, dither=Image.Dither.NONE))
+            # One palette for every frame, from the first frame and a strip of every colour
+            # drawn: a colour the first frame lacks (no force arrows in a flight phase) keeps
+            # an entry of its own.
+            colours = [artist.get_color() for artist in moving]
+            swatch = np.asarray([to_rgb(c) for c in colours]) * 255
+            strip = np.broadcast_to(swatch[np.arange(rgb.shape[1]) % len(colours)], (8,) + rgb.shape[1:])
+            palette = Image.fromarray(np.concatenate([rgb, strip]).astype(np.uint8)).convert(
+                "P", palette=Image.Palette.ADAPTIVE)
+        images.append(Image.fromarray(rgb).quantize(palette=palette, dither=Image.Dither.NONE))
     path = os.fspath(path)
     atomic_write(path, lambda fh: images[0].save(fh, format="GIF", save_all=True, append_images=images[1:],
                                                  duration=frame_ms, loop=0))

@@ -36,7 +36,8 @@ def reference():
 @pytest.fixture(scope="session", autouse=True)
 def _compilation_cache_of_the_session(tmp_path_factory):
     """The command line's persistent compilation cache (on by default, in the user's cache folder)
-    goes to a folder of this test session: tests that call ``main`` never write into the user's."""
+    goes to a folder of this test session, unless ``JAXMPC_CACHE_DIR`` is set: the tests never
+    write into the default one."""
     if "JAXMPC_CACHE_DIR" not in os.environ:
         os.environ["JAXMPC_CACHE_DIR"] = str(tmp_path_factory.mktemp("jaxmpc_cache"))
     yield
@@ -44,7 +45,8 @@ def _compilation_cache_of_the_session(tmp_path_factory):
 
 @pytest.fixture(scope="module", autouse=True)
 def _release_compiled_programs():
-    """Drop every compiled program when a test module ends.
+    """Drop every compiled program when a test module ends, and the persistent cache a
+    command-line test switched on (``main`` turns it on for the process).
 
     Each program XLA compiles for the CPU keeps its machine code in memory
     mappings of its own until it is freed; one process running the whole suite
@@ -53,6 +55,9 @@ def _release_compiled_programs():
     where the next compile aborts the process.  Programs are shared within a
     module (module-scoped fixtures), not across modules.
     """
+    cache = jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs
     yield
+    jax.config.update("jax_compilation_cache_dir", cache[0])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", cache[1])
     jax.clear_caches()
     gc.collect()

@@ -53,6 +53,19 @@ def test_gif(rollout, tmp_path):
         assert im.n_frames == 12 * 4 // 8
 
 
+def test_gif_frames_move_below_the_title(rollout, tmp_path):
+    """Drawn over a fixed background, the frames still change below the title (the body and the
+    legs move), and no two consecutive frames are the same picture."""
+    path = animate_rollout(rollout, tmp_path / "trot.gif", stride=2, dpi=30, fps=10)
+    frames = []
+    with Image.open(path) as im:
+        for k in range(im.n_frames):
+            im.seek(k)
+            frames.append(np.asarray(im.convert("RGB"), int))
+    top = frames[0].shape[0] // 6  # the title band
+    assert len(frames) == 24 and all(np.any(a[top:] != b[top:]) for a, b in zip(frames, frames[1:]))
+
+
 def test_plot_errors(rollout, tmp_path):
     summary_only = rollout._replace(log=None)
     with pytest.raises(ValueError, match="log='full'"):

@@ -265,6 +265,8 @@ def test_statuses_are_per_member(chunked, solve8):
 
 
 def test_solve_problem_results_do_not_depend_on_chunk(chunked):
+    """The same members' results mapped, vmapped and queued (the queue: ``solve_batch`` at two
+    slots, what ``solve_problem`` runs for ``chunk="queue"``)."""
     _, _, sols = chunked
     ref = sols[1]
     for c in CHUNKS[1:]:
@@ -279,11 +281,19 @@ def test_solve_problem_results_do_not_depend_on_chunk(chunked):
         np.testing.assert_allclose(np.asarray(sol.objective), np.asarray(ref.objective), rtol=CHUNK_TOL)
 
 
-def test_queue_resolves_to_slots():
-    """``chunk="queue"`` is the queue at 64 slots, or the whole batch when it is smaller
-    (``solve_problem`` hands it to ``solve_batch``, the program the tests here compile)."""
+def test_solve_problem_hands_a_queue_to_solve_batch(six):
+    """``chunk="queue"`` is the queue at 64 slots, or the whole batch when it is smaller, and
+    ``solve_problem`` then runs ``solve_batch``: the same program as the queue tests' (compared
+    as traced, not compiled again)."""
+    from jaxmpc import _solver
+
     assert _batching.batch_chunk("queue", 1000) == _batching.Queue(64)
     assert _batching.batch_chunk("queue", 6) == _batching.Queue(6)
+    problems, guesses = six
+    batch, init = stack(problems), stack(guesses)
+    dispatched = jax.make_jaxpr(lambda p, i: _solver._solve_batch(p, i, CAPPED, _batching.Queue(2)))(batch, init)
+    direct = jax.make_jaxpr(lambda p, i: jaxmpc.solve_batch(p, CAPPED, i, slots=2))(batch, init)
+    assert str(dispatched) == str(direct)
 
 
 def test_queued_member_does_not_depend_on_its_batch(queued):
