@@ -375,8 +375,8 @@ def animate_rollout(rollout, path, *, index=None, params: Params | None = None, 
     # The axes do not move (the camera follows the body), so they are drawn once: each
     # frame restores that background and draws only the moving lines and the title
     # over it (redrawing the 3-D axes, their panes, ticks and labels was most of the
-    # time of a quick-start run).  Frames go straight into Pillow, all on the first
-    # frame's palette.
+    # time of a quick-start run).  Frames go straight into Pillow, all on one palette
+    # (made below, with the first frame).
     from PIL import Image
 
     fig.set_dpi(dpi)
