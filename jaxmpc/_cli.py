@@ -3,7 +3,9 @@
 The entry point (not the library) switches JAX to float64 unless
 ``--float32`` is given, and keeps compiled programs in JAX's persistent
 compilation cache (``$JAXMPC_CACHE_DIR``, default ``~/.cache/jaxmpc/jax``;
-``JAXMPC_CACHE_DIR=off`` turns it off), so a second run skips most compiling.
+``JAXMPC_CACHE_DIR=off`` turns it off), so a second run skips most compiling;
+``run`` also keeps its loop's compiled programs whole in the ``executables``
+folder there (:mod:`jaxmpc._executables`), so a second run does not trace them.
 """
 
 from __future__ import annotations
@@ -494,18 +496,22 @@ def compilation_cache_dir() -> str | None:
     return os.path.join(base, "jaxmpc", "jax")
 
 
-def _use_compilation_cache(jax) -> None:
+def _use_compilation_cache(jax) -> str | None:
+    """Switch on JAX's persistent cache; the folder for whole executables (``None``: no cache)."""
     path = compilation_cache_dir()
     if path is None:
-        return
+        return None
     try:
         os.makedirs(path, exist_ok=True)
     except OSError:
-        return  # an unwritable cache only costs compile time
+        return None  # an unwritable cache only costs compile time
     jax.config.update("jax_compilation_cache_dir", path)
     # Every program, small ones included (the dozens of small programs that size the loop,
     # too), so that a warm run compiles nothing.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    # The run's few large programs are also kept whole, so that a second run does not even
+    # trace and lower them (jaxmpc._executables).
+    return os.path.join(path, "executables")
 
 
 def _exit_on_interrupt(command: str) -> None:
@@ -554,11 +560,13 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", not args.float32)
-    _use_compilation_cache(jax)
+    from jaxmpc._executables import kept_in
+
     try:
-        return {"problem": _cmd_problem, "solve": _cmd_solve, "run": _cmd_run,
-                "reproduce": _cmd_reproduce, "sweep": _cmd_sweep,
-                "tune": _cmd_tune}[args.command](args)
+        with kept_in(_use_compilation_cache(jax)):
+            return {"problem": _cmd_problem, "solve": _cmd_solve, "run": _cmd_run,
+                    "reproduce": _cmd_reproduce, "sweep": _cmd_sweep,
+                    "tune": _cmd_tune}[args.command](args)
     except ValueError as err:
         print(f"jaxmpc {args.command}: error: {err}", file=sys.stderr)
         return 2

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmpc._batching import batch_chunk
+from jaxmpc._executables import call
 from jaxmpc._gaits import GaitTable, horizon
 from jaxmpc._layout import required_sizes
 from jaxmpc._loop import build_phase_problem, closed_loop, closed_loop_batch, finish_loop, initial_guess, run_phases, \
@@ -102,8 +103,8 @@ def _sizes_for_gait(table: GaitTable, n_phases: int, divisions: int) -> tuple[in
     x0 = np.zeros(12)
     x0[2] = Params().z0
     phases = np.arange(n, dtype=np.int32)
-    problems = _build_at_phases(jnp.asarray(x0), GaitTable(*(jnp.asarray(x) for x in table)), jnp.asarray(phases),
-                                n_phases=n_phases, divisions=divisions)
+    problems = call(_build_at_phases, jnp.asarray(x0), GaitTable(*(jnp.asarray(x) for x in table)),
+                    jnp.asarray(phases), n_phases=n_phases, divisions=divisions)
     return required_sizes(problems)
 
 
@@ -160,12 +161,12 @@ def _simulate_with_progress(scenario: Scenario, config: LoopConfig) -> Rollout:
 
     n = config.n_iterations
     length = min(_PROGRESS_PHASES, n)
-    carry = _start_loop_jit(scenario, config=config)
+    carry = call(_start_loop_jit, scenario, config=config)
     pieces = []
     with tqdm(total=n, unit="phase", desc="simulating", dynamic_ncols=True, leave=False) as bar:
         done = 0
         while done < n:  # the last piece may run past n: phases after the end change nothing, and are cut
-            carry, out = _run_phases_jit(carry, scenario, config=config, length=length)
+            carry, out = call(_run_phases_jit, carry, scenario, config=config, length=length)
             pieces.append(jax.tree_util.tree_map(np.asarray, out))
             done += length
             bar.update(min(length, n - bar.n))
@@ -201,7 +202,8 @@ def simulate(scenario: Scenario, config: LoopConfig = LoopConfig(), *, timing: s
     if progress:
         out = _simulate_with_progress(scenario, config)
     else:
-        out = _run_timed(closed_loop_jit, scenario, config, "none" if timing == "per_solve" else timing)
+        out = _run_timed(functools.partial(call, closed_loop_jit), scenario, config,
+                         "none" if timing == "per_solve" else timing)
     if timing == "per_solve":
         out = out._replace(solve_seconds=time_solves(scenario, out, config))
     return out

@@ -1,10 +1,11 @@
 """The main job: ``jaxmpc run`` writes a summary, plots and an animation; argument errors of the commands."""
 
 import json
+import pathlib
 
 import pytest
 
-from jaxmpc._cli import main
+from jaxmpc._cli import compilation_cache_dir, main
 
 
 RUN = ["run", "--gait", "trot", "--speed", "0.5", "--duration", "1.5", "--push", "0.5:-5,2,0"]
@@ -34,6 +35,19 @@ def test_run_times_the_solves_only_when_asked(tmp_path, capsys):
     s = json.loads((out / "summary.json").read_text())
     assert s["solve_ms"] == {"mean": None, "std": None, "median": None, "source": "none"}
     assert s["solves"] == 6 and not (out / "animation.gif").exists()
+
+
+def test_a_second_run_loads_its_programs(tmp_path, capsys, monkeypatch):
+    """The run's programs are kept whole in the cache folder; a second run compiles none and writes the same summary."""
+    from jaxmpc import _executables
+
+    first, second = tmp_path / "first", tmp_path / "second"
+    assert main(RUN + ["--no-gif", "--out", str(first)]) == 0
+    assert list(pathlib.Path(compilation_cache_dir(), "executables").glob("*.jaxexe"))
+    monkeypatch.setattr(_executables, "_store", lambda key, compiled: pytest.fail("compiled again"))
+    assert main(RUN + ["--no-gif", "--out", str(second)]) == 0
+    capsys.readouterr()
+    assert (first / "summary.json").read_text() == (second / "summary.json").read_text()
 
 
 @pytest.mark.parametrize("argv, match", [
