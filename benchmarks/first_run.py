@@ -5,8 +5,8 @@
 Runs README's ``jaxmpc run --gait trot --speed 1.0 --duration 5 --push
 2.0:-23.1,8.25,0`` twice in fresh processes with a new, empty
 ``JAXMPC_CACHE_DIR``, timed from launch to exit (imports, compiling,
-simulating, plots and the GIF), three times each
-pair.  Writes the ``first_run`` section of ``benchmarks/RESULTS.md`` and the
+simulating, plots and the GIF) with stderr on a pseudo-terminal as in a
+shell, three pairs.  Writes the ``first_run`` section of ``benchmarks/RESULTS.md`` and the
 figures in README's quick start.
 """
 
@@ -27,12 +27,33 @@ PAIRS = 3
 
 
 def _timed(cache: str, out: str) -> float:
+    """Launch to exit, with stderr on a pseudo-terminal as in a shell (the command then shows its progress bar)."""
+    import os
+    import pty
+    import threading
+
+    leader, follower = pty.openpty()
+    drain = threading.Thread(target=_drain, args=(leader,), daemon=True)
+    drain.start()
+    t0 = time.perf_counter()
+    try:
+        subprocess.run([sys.executable, "-m", "jaxmpc", *COMMAND, "--out", out], check=True,
+                       stdout=subprocess.DEVNULL, stderr=follower, env={**os.environ, "JAXMPC_CACHE_DIR": cache})
+        return time.perf_counter() - t0
+    finally:
+        os.close(follower)
+        drain.join(timeout=5)
+        os.close(leader)
+
+
+def _drain(fd: int) -> None:
     import os
 
-    t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "jaxmpc", *COMMAND, "--out", out], check=True, stdout=subprocess.DEVNULL,
-                   env={**os.environ, "JAXMPC_CACHE_DIR": cache})
-    return time.perf_counter() - t0
+    try:
+        while os.read(fd, 4096):
+            pass
+    except OSError:  # the terminal closed
+        pass
 
 
 def main() -> int:
@@ -50,7 +71,8 @@ def main() -> int:
     lines = ["# First run: the quick-start command, cold and warm", "",
              f"Written by `{info['script']}` on {started}, commit `{info['git_commit']}` (git describe --always "
              "--dirty). Do not edit by hand.", "", _machine.machine_table(info), "",
-             f"`jaxmpc {' '.join(COMMAND)} --out OUT` in a fresh process, launch to exit, {PAIRS} pairs; each pair "
+             f"`jaxmpc {' '.join(COMMAND)} --out OUT` in a fresh process, launch to exit, its stderr on a "
+             f"pseudo-terminal as in a shell (so with its progress bar), {PAIRS} pairs; each pair "
              "with a new, empty `JAXMPC_CACHE_DIR` (first run: compiles; second: the cache the first filled).", "",
              "| run | median (s) | min–max (s) |", "| --- | --- | --- |",
              f"| first (empty cache) | {c:.1f} | {min(cold):.1f}–{max(cold):.1f} |",
