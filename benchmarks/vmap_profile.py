@@ -1,0 +1,196 @@
+"""Where a lock-step (vmapped) iteration spends its time, by XLA operation, against one problem at a time.
+
+    python benchmarks/vmap_profile.py
+
+The interior-point iteration (``step``) of 64 different trot problems at their
+case-D starting point, this process pinned to one core, float64:
+
+1. µs per member of one iteration at lock-step widths 1, 4, 16 and 64 (the
+   branch-free iteration, ``jax.vmap`` over the width, ``lax.map`` over the
+   groups) and one problem at a time (the branched iteration);
+2. XLA's own per-operation trace (``--xla_cpu_enable_xprof_traceme``, read
+   from ``jax.profiler``'s Perfetto trace) of the width-64 lock step and of one
+   at a time, summed by kind of operation per member, and the lock step's
+   largest operations with their shapes.
+
+Writes the ``vmap_profile`` section of ``benchmarks/RESULTS.md``.
+"""
+
+from __future__ import annotations
+
+import collections
+import glob
+import gzip
+import json
+import os
+import pathlib
+import re
+import sys
+import tempfile
+import time
+
+# XLA reads its flags once, at the first compile: before jax is imported.
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_enable_xprof_traceme=true").strip()
+
+import numpy as np  # noqa: E402
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+BATCH = 64
+WIDTHS = (1, 4, 16, 64)
+REPEATS, STEPS = 5, 5
+TOP = 15
+
+
+def _kind(name: str) -> str:
+    """A thunk's kind from XLA's name for it."""
+    base = re.sub(r"\.\d+$", "", name)
+    if base.startswith(("dot", "ynn_fusion", "xnn_fusion")) or "dot" in base:
+        return "matrix products (dot, XNNPACK dot fusions)"
+    if base.startswith(("custom-call", "lapack", "cholesky", "triangular")):
+        return "LAPACK and other custom calls"
+    if base in ("while", "conditional", "call", "copy-start", "copy-done") or base.startswith(("while", "cond")):
+        return "control flow"
+    parts = set(base.replace("-", "_").split("_"))
+    if parts & {"concatenate", "pad", "slice", "bitcast", "copy", "transpose", "dynamic", "update", "gather",
+                "broadcast", "reshape", "iota"} and not parts & {"multiply", "add", "subtract", "divide", "reduce",
+                                                                   "select", "exponential", "log", "sqrt", "abs",
+                                                                   "maximum", "minimum", "compare", "and", "or"}:
+        return "data movement (concatenate, pad, slice, copy, transpose)"
+    if "reduce" in parts:
+        return "reductions"
+    return "elementwise and select fusions"
+
+
+def main() -> int:
+    import jax
+    import jax.numpy as jnp
+    from jax import lax
+
+    jax.config.update("jax_enable_x64", True)
+    import jaxmpc
+    from benchmarks import _machine
+    from benchmarks.solve import make_problems, sized_options, stack
+    from jaxmpc import _interior_point, _layout
+
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    started = time.strftime("%Y-%m-%d %H:%M %Z")
+    problems, _ = make_problems("trot", BATCH, 2, 4, seed0=1000, label=f"build {BATCH}")
+    P, options = stack(problems), sized_options(problems)
+
+    def setup(p):
+        lay = _layout.layout(p, options.max_slots, options.max_footholds)
+        z0 = _layout.encode(jaxmpc.Guess(p.xd.at[0].set(p.x0), p.uref), p, lay)
+        return lay, _interior_point.initial_state(z0, p, lay), _interior_point.proximal_weights(p, lay)
+
+    lay, st, prox = jax.jit(jax.vmap(setup))(P)
+    args = (st, P, lay, prox)
+
+    def iterations(branch_free):
+        def one(a):
+            state, p, ll, xx = a
+
+            def body(s, _):
+                s = _interior_point.step(s, p, ll, options, options.max_iterations, xx, branch_free=branch_free)
+                return s._replace(k=jnp.zeros((), jnp.int32), done=jnp.asarray(False)), None
+
+            return lax.scan(body, state, None, length=STEPS)[0].z
+        return one
+
+    def program(width):
+        """``width`` members in lock step (vmap), the groups one after another; ``None``: the branched
+        iteration one problem at a time."""
+        if width is None:
+            return jax.jit(lambda *a: lax.map(iterations(False), a))
+
+        def grouped(*a):
+            groups = jax.tree_util.tree_map(lambda x: x.reshape((BATCH // width, width) + x.shape[1:]), a)
+            out = lax.map(lambda g: jax.vmap(iterations(True))(g), groups)
+            return out.reshape((BATCH,) + out.shape[2:])
+        return jax.jit(grouped)
+
+    def timed(compiled):
+        jax.block_until_ready(compiled(*args))
+        times = []
+        for _ in range(REPEATS):
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(*args))
+            times.append(1e6 * (time.perf_counter() - t0) / BATCH / STEPS)
+        return times
+
+    def traced(compiled):
+        with tempfile.TemporaryDirectory() as d:
+            with jax.profiler.trace(d, create_perfetto_trace=True):
+                for _ in range(REPEATS):
+                    jax.block_until_ready(compiled(*args))
+            (path,) = glob.glob(f"{d}/**/*.trace.json.gz", recursive=True)
+            with gzip.open(path) as fh:
+                events = json.load(fh)
+        events = events["traceEvents"] if isinstance(events, dict) else events
+        per_op = collections.Counter()
+        calls = collections.Counter()
+        skip = ("ThunkExecutor", "$", "PjitFunction", "CommonPjRt", "PjRt", "Execute")
+        for e in events:
+            name = e.get("name", "")
+            if e.get("ph") == "X" and not name.startswith(skip) and "::" not in name:
+                per_op[name] += e.get("dur", 0.0) / REPEATS / BATCH / STEPS  # µs per member and iteration
+                calls[name] += 1
+        return per_op, calls
+
+    rows, compiled = [], {}
+    for width in WIDTHS + (None,):
+        label = "one at a time (branched)" if width is None else f"lock step {width} (branch-free)"
+        print(f"[vmap_profile] {label}: compiling", file=sys.stderr, flush=True)
+        t0 = time.perf_counter()
+        c = program(width).lower(*args).compile()
+        compile_s = time.perf_counter() - t0
+        times = timed(c)
+        rows.append((label, float(np.median(times)), min(times), max(times), compile_s))
+        compiled[width] = c
+        print(f"  {np.median(times):.0f} µs per member and iteration", file=sys.stderr, flush=True)
+
+    profiles = {w: traced(compiled[w]) for w in (BATCH, None)}
+    shapes = {}
+    for line in compiled[BATCH].as_text().splitlines():
+        m = re.match(r"\s*%([\w.\-]+) = (\S+)", line)
+        if m:
+            shapes[m.group(1)] = m.group(2)
+
+    info = _machine.machine_info()
+    lines = ["# Where a lock-step iteration spends its time", "",
+             f"Written by `{info['script']}` on {started}, commit `{info['git_commit']}` (git describe --always "
+             "--dirty). Do not edit by hand.", "", _machine.machine_table(info), "",
+             f"Trot (N = 2, K = 4), float64, {BATCH} different problems at their case-D starting point, "
+             f"{STEPS} iterations from there, this process pinned to one core; µs per member and iteration, "
+             f"median of {REPEATS} calls after a compiling one.", "",
+             "| iteration | µs per member (median) | min–max | compile s |", "| --- | --- | --- | --- |"]
+    lines += [f"| {label} | {med:.0f} | {lo:.0f}–{hi:.0f} | {cs:.0f} |" for label, med, lo, hi, cs in rows]
+    kinds = sorted({_kind(k) for p, _ in profiles.values() for k in p})
+    total = {w: sum(p.values()) for w, (p, _) in profiles.items()}
+    lines += ["", "XLA's per-operation trace of the same calls (the profiler on), summed by kind, µs per member "
+              "and iteration, and the number of operations run per iteration:", "",
+              f"| kind | one at a time µs | ops | lock step {BATCH} µs | ops |", "| --- | --- | --- | --- | --- |"]
+    for kind in kinds:
+        cells = []
+        for w in (None, BATCH):
+            per_op, calls = profiles[w]
+            names = [k for k in per_op if _kind(k) == kind]
+            n_ops = sum(calls[k] for k in names) / REPEATS / STEPS / (BATCH if w is None else 1)
+            cells += [f"{sum(per_op[k] for k in names):.0f}", f"{n_ops:.0f}"]
+        lines.append(f"| {kind} | " + " | ".join(cells) + " |")
+    lines.append(f"| **all** | {total[None]:.0f} | | {total[BATCH]:.0f} | |")
+    per_op, _ = profiles[BATCH]
+    lines += ["", f"The lock step's {TOP} largest operations (XLA's names; the shape includes the batch axis):", "",
+              "| operation | result | µs per member and iteration | share |", "| --- | --- | --- | --- |"]
+    for name, us in per_op.most_common(TOP):
+        lines.append(f"| `{name}` | `{shapes.get(name, '?')}` | {us:.1f} | {us / total[BATCH]:.1%} |")
+    _machine.write_section(ROOT / "benchmarks" / "RESULTS.md", "vmap_profile", "\n".join(lines))
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
