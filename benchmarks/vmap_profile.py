@@ -42,6 +42,7 @@ BATCH = 64
 WIDTHS = (1, 4, 16, 64)
 REPEATS, STEPS = 5, 5
 TOP = 15
+CONTROL = "loops and branches (contain the others; not summed)"
 
 
 def _kind(name: str) -> str:
@@ -52,12 +53,13 @@ def _kind(name: str) -> str:
     if base.startswith(("custom-call", "lapack", "cholesky", "triangular")):
         return "LAPACK and other custom calls"
     if base in ("while", "conditional", "call", "copy-start", "copy-done") or base.startswith(("while", "cond")):
-        return "control flow"
+        return CONTROL
     parts = set(base.replace("-", "_").split("_"))
-    if parts & {"concatenate", "pad", "slice", "bitcast", "copy", "transpose", "dynamic", "update", "gather",
-                "broadcast", "reshape", "iota"} and not parts & {"multiply", "add", "subtract", "divide", "reduce",
-                                                                   "select", "exponential", "log", "sqrt", "abs",
-                                                                   "maximum", "minimum", "compare", "and", "or"}:
+    moves = {"concatenate", "pad", "slice", "bitcast", "copy", "transpose", "dynamic", "update", "gather",
+             "broadcast", "reshape", "iota"}
+    arithmetic = {"multiply", "add", "subtract", "divide", "reduce", "select", "exponential", "log", "sqrt", "abs",
+                  "maximum", "minimum", "compare", "and", "or"}
+    if parts & moves and not parts & arithmetic:
         return "data movement (concatenate, pad, slice, copy, transpose)"
     if "reduce" in parts:
         return "reductions"
@@ -169,9 +171,13 @@ def main() -> int:
              "| iteration | µs per member (median) | min–max | compile s |", "| --- | --- | --- | --- |"]
     lines += [f"| {label} | {med:.0f} | {lo:.0f}–{hi:.0f} | {cs:.0f} |" for label, med, lo, hi, cs in rows]
     kinds = sorted({_kind(k) for p, _ in profiles.values() for k in p})
-    total = {w: sum(p.values()) for w, (p, _) in profiles.items()}
+    total = {w: sum(v for k, v in p.items() if _kind(k) != CONTROL) for w, (p, _) in profiles.items()}
+    untraced = {w: med for w, (_, med, *_rest) in zip(WIDTHS + (None,), rows)}
     lines += ["", "XLA's per-operation trace of the same calls (the profiler on), summed by kind, µs per member "
-              "and iteration, and the number of operations run per iteration:", "",
+              "and iteration, and the number of operations run per iteration (one at a time: per member; lock "
+              "step: for the whole batch).  Tracing costs about a microsecond per operation, so one problem at a "
+              f"time, with its many tiny operations, is inflated: traced {total[None]:.0f} µs against "
+              f"{untraced[None]:.0f} µs untraced (lock step {total[BATCH]:.0f} against {untraced[BATCH]:.0f}).", "",
               f"| kind | one at a time µs | ops | lock step {BATCH} µs | ops |", "| --- | --- | --- | --- | --- |"]
     for kind in kinds:
         cells = []
