@@ -11,7 +11,10 @@ case-D starting point, this process pinned to one core, float64:
 2. XLA's own per-operation trace (``--xla_cpu_enable_xprof_traceme``, read
    from ``jax.profiler``'s Perfetto trace) of the width-64 lock step and of one
    at a time, summed by kind of operation per member, and the lock step's
-   largest operations with their shapes.
+   largest operations with their shapes.  The operation counts are exact; the
+   spans overlap where XLA runs operations concurrently and carry the
+   tracing's own cost, so the timings of part 1 (no profiler) are the
+   measurement, the spans a rough split of it.
 
 Writes the ``vmap_profile`` section of ``benchmarks/RESULTS.md``.
 """
@@ -175,9 +178,11 @@ def main() -> int:
     untraced = {w: med for w, (_, med, *_rest) in zip(WIDTHS + (None,), rows)}
     lines += ["", "XLA's per-operation trace of the same calls (the profiler on), summed by kind, µs per member "
               "and iteration, and the number of operations run per iteration (one at a time: per member; lock "
-              "step: for the whole batch).  Tracing costs about a microsecond per operation, so one problem at a "
-              f"time, with its many tiny operations, is inflated: traced {total[None]:.0f} µs against "
-              f"{untraced[None]:.0f} µs untraced (lock step {total[BATCH]:.0f} against {untraced[BATCH]:.0f}).", "",
+              "step: for the whole batch).  The durations are XLA's per-operation spans: they overlap where its "
+              "executor runs independent operations concurrently, and tracing adds its own cost per operation, so "
+              f"their sums exceed the untraced times: {total[None]:.0f} µs against {untraced[None]:.0f} µs one at a "
+              f"time (hundreds of tiny operations), {total[BATCH]:.0f} against {untraced[BATCH]:.0f} in lock step. "
+              "The operation counts are exact; the durations say where the lock step's time goes only roughly.", "",
               f"| kind | one at a time µs | ops | lock step {BATCH} µs | ops |", "| --- | --- | --- | --- | --- |"]
     for kind in kinds:
         cells = []
