@@ -56,30 +56,49 @@ def kept_in(folder: str | os.PathLike | None):
 def call(jitted, *args, **static):
     """``jitted(*args, **static)``, from a kept executable when :func:`kept_in` names a folder.
 
-    ``static`` are ``jitted``'s static arguments (by name); ``args`` its array
-    arguments.  Bit for bit the same result as ``jitted`` (the same program).
+    ``jitted`` is a module-level ``jax.jit`` of a module-level function (its
+    module and name identify it); ``static`` are its static arguments (by
+    name), ``args`` its array arguments.  Bit for bit the same result as
+    ``jitted`` (the same program).  Kept only in one process with one device.
     """
     leaves = jax.tree_util.tree_leaves(args)
-    if _folder is None or jax.config.jax_disable_jit or any(isinstance(x, jax.core.Tracer) for x in leaves):
+    static_text = repr(sorted(static.items()))
+    if (_folder is None or jax.config.jax_disable_jit or any(isinstance(x, jax.core.Tracer) for x in leaves)
+            or " at 0x" in static_text or jax.process_count() > 1 or jax.local_device_count() > 1):
+        # Not kept: a static argument whose repr is not its value (a function) would make a key
+        # that names nothing; with several processes or devices a loaded program would be placed
+        # on all of them, not on the one device it was compiled for.
         return jitted(*args, **static)
-    key = _key(jitted, args, static)
+    key = _key(jitted, args, static_text)
     compiled = _loaded.get(key)
     if compiled is None:
         compiled = _load(key)
         if compiled is None:
-            compiled = jitted.trace(*args, **static).lower().compile()
+            compiled = _compile(jitted, args, static)
             _store(key, compiled)
         _loaded[key] = compiled
     return compiled(*args)
 
 
-def _key(jitted, args, static) -> str:
+def _compile(jitted, args, static):
+    """Compiled here, never taken from JAX's persistent cache: an executable loaded from that cache
+    serialises without its kernels, and the program loaded from such a file fails when it runs
+    ("Function ... not found")."""
+    before = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", False)
+    try:
+        return jitted.trace(*args, **static).lower().compile()
+    finally:
+        jax.config.update("jax_enable_compilation_cache", before)
+
+
+def _key(jitted, args, static_text: str) -> str:
     leaves, tree = jax.tree_util.tree_flatten(args)
     device = jax.devices()[0]
     parts = [_source_digest(), _host(), jax.__version__, _jaxlib_version(), jax.default_backend(), device.device_kind,
              device.client.platform_version, str(jax.device_count()), os.environ.get("XLA_FLAGS", ""),
              repr([(name, getattr(jax.config, name)) for name in _SETTINGS]),
-             f"{jitted.__module__}.{jitted.__qualname__}", repr(sorted(static.items())), str(tree),
+             f"{jitted.__module__}.{jitted.__qualname__}", static_text, str(tree),
              repr([str(jax.typeof(x)) for x in leaves])]
     return hashlib.sha256("\x00".join(parts).encode()).hexdigest()[:32]
 

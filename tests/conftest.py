@@ -3,21 +3,10 @@
 float64 is switched on here, by the tests, never by the library on import.
 """
 
-import atexit
-import shutil
-import tempfile
-
 import jax
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
-# A persistent compilation cache for this test session only: modules drop their compiled
-# programs when they end (below), and a later module that compiles the same program (the
-# closed loop of a gait at a shared configuration, say) loads it instead of compiling it
-# again.  Set before anything compiles: JAX decides once per process whether it uses one.
-_SESSION_CACHE = tempfile.mkdtemp(prefix="jaxmpc-tests-xla-")
-atexit.register(shutil.rmtree, _SESSION_CACHE, ignore_errors=True)
-jax.config.update("jax_compilation_cache_dir", _SESSION_CACHE)
 
 import gc  # noqa: E402
 import os  # noqa: E402

@@ -76,6 +76,25 @@ def test_the_key_follows_static_arguments_dtypes_and_the_source(tmp_path, monkey
         assert len(compiles) == 4 and len(_kept(tmp_path)) == 4
 
 
+def _apply(a, fn):
+    return fn(a)
+
+
+def _double(a):
+    return 2.0 * a
+
+
+apply = jax.jit(_apply, static_argnames=("fn",))
+
+
+def test_a_function_as_static_argument_is_not_kept(tmp_path, compiles):
+    """A function's repr names its address, not its value: such a program is only called."""
+    with _executables.kept_in(tmp_path):
+        out = _executables.call(apply, A, fn=_double)
+        assert not compiles and not _kept(tmp_path)
+    np.testing.assert_array_equal(np.asarray(out), 2.0 * A)
+
+
 def test_a_damaged_file_is_compiled_again_and_replaced(tmp_path, compiles):
     with _executables.kept_in(tmp_path):
         _executables.call(program, A, B, scale=5.0)
@@ -100,31 +119,41 @@ def test_the_folder_keeps_the_newest_programs(tmp_path, monkeypatch):
     assert len(kept) == 2 and oldest not in kept
 
 
-def test_a_fresh_process_runs_a_loaded_linear_algebra_program(tmp_path):
-    """A process that lowers nothing itself: XLA's LAPACK kernels must be bound before the loaded program runs
-    (without it the second process crashes)."""
+def test_a_fresh_process_runs_a_loaded_program(tmp_path):
+    """Three processes with JAX's persistent cache on, as the command line has it: the first fills that
+    cache, the second compiles and keeps the program, the third loads it and lowers nothing itself.
+
+    Two ways the third would fail: XLA's LAPACK kernels unbound (they are bound when a linear-algebra
+    operation is first lowered: the process crashes), and a program kept from an executable that JAX's
+    cache gave (it serialises without its kernels: "Function ... not found" when it runs)."""
     script = tmp_path / "kept.py"
     script.write_text(textwrap.dedent(f"""
         import sys
         import jax
         jax.config.update("jax_enable_x64", True)
+        jax.config.update("jax_compilation_cache_dir", {str(tmp_path / "xla")!r})
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         import jax.numpy as jnp
         import numpy as np
         from jaxmpc import _executables
         traces = []
         def f(a):
             traces.append(1)
-            return jnp.linalg.cholesky(a @ a.T + jnp.eye(3))
-        with _executables.kept_in({str(tmp_path / "kept")!r}):
-            out = _executables.call(jax.jit(f), np.arange(9.0).reshape(3, 3))
+            return jnp.linalg.cholesky(a @ a.T + jnp.eye(3)) * jnp.sum(a[1:], axis=0)
+        a = np.arange(9.0).reshape(3, 3)
+        if sys.argv[1] == "fill":
+            out = jax.jit(f)(a)
+        else:
+            with _executables.kept_in({str(tmp_path / "kept")!r}):
+                out = _executables.call(jax.jit(f), a)
         print(len(traces), repr(np.asarray(out).tobytes()))
     """))
-    runs = [subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
-            for _ in range(2)]
+    runs = [subprocess.run([sys.executable, str(script), arg], capture_output=True, text=True, timeout=300)
+            for arg in ("fill", "keep", "load")]
     for run in runs:
         assert run.returncode == 0, run.stderr[-2000:]
-    (traced, first), (again, second) = (r.stdout.split(" ", 1) for r in runs)
-    assert (traced, again) == ("1", "0") and first == second
+    (_, filled), (traced, first), (again, second) = (r.stdout.split(" ", 1) for r in runs)
+    assert (traced, again) == ("1", "0") and filled == first == second
 
 
 def test_simulate_runs_its_kept_programs(tmp_path, compiles):
