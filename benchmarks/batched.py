@@ -82,21 +82,15 @@ def worker_throughput(gait: str, mode: str, batches: list[int]) -> list[dict]:
     return rows
 
 
-def worker_step(gait: str, mode: str) -> dict:
-    """µs per member and iteration of ``step`` (each member's step repeated STEP_REPEATS times)."""
-    import os
-
+def step_inputs(gait: str, n: int, seed0: int):
+    """``((state, problems, layouts, proximal weights), options)``: ``n`` perturbed problems (leading batch
+    axis) at their case-D starting iterate, as ``_interior_point.step`` takes them."""
     import jax
-    import jax.numpy as jnp
-    from jax import lax
 
-    jax.config.update("jax_enable_x64", True)
     import jaxmpc
     from jaxmpc import _interior_point, _layout
 
-    if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
-    P, options = _problems(gait, STEP_BATCH, 1000)
+    P, options = _problems(gait, n, seed0)
 
     def setup(p):
         lay = _layout.layout(p, options.max_slots, options.max_footholds)
@@ -104,7 +98,16 @@ def worker_step(gait: str, mode: str) -> dict:
         return lay, _interior_point.initial_state(z0, p, lay), _interior_point.proximal_weights(p, lay)
 
     lay, st, prox = jax.jit(jax.vmap(setup))(P)
-    branch_free = mode == "lock step, branch-free"
+    return (st, P, lay, prox), options
+
+
+def repeated_steps(options, branch_free: bool, repeats: int):
+    """One member's iteration ``repeats`` times in a row (iteration count and ``done`` reset, so every one
+    runs in full): a function of ``(state, problem, layout, proximal weights)`` returning ``z``."""
+    import jax.numpy as jnp
+    from jax import lax
+
+    from jaxmpc import _interior_point
 
     def one(args):
         state, p, ll, xx = args
@@ -113,7 +116,26 @@ def worker_step(gait: str, mode: str) -> dict:
             s = _interior_point.step(s, p, ll, options, options.max_iterations, xx, branch_free=branch_free)
             return s._replace(k=jnp.zeros((), jnp.int32), done=jnp.asarray(False)), None
 
-        return lax.scan(body, state, None, length=STEP_REPEATS)[0].z
+        return lax.scan(body, state, None, length=repeats)[0].z
+
+    return one
+
+
+def worker_step(gait: str, mode: str) -> dict:
+    """µs per member and iteration of ``step`` (each member's step repeated STEP_REPEATS times)."""
+    import os
+
+    import jax
+    from jax import lax
+
+    jax.config.update("jax_enable_x64", True)
+    from jaxmpc import _interior_point
+
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    (st, P, lay, prox), options = step_inputs(gait, STEP_BATCH, 1000)
+    branch_free = mode == "lock step, branch-free"
+    one = repeated_steps(options, branch_free, STEP_REPEATS)
 
     f = jax.jit((lambda *a: lax.map(one, a)) if mode == "one at a time" else (lambda *a: jax.vmap(one)(a)))
     t0 = time.perf_counter()

@@ -71,49 +71,26 @@ def _kind(name: str) -> str:
 
 def main() -> int:
     import jax
-    import jax.numpy as jnp
     from jax import lax
 
     jax.config.update("jax_enable_x64", True)
-    import jaxmpc
     from benchmarks import _machine
-    from benchmarks.solve import make_problems, sized_options, stack
-    from jaxmpc import _interior_point, _layout
+    from benchmarks.batched import repeated_steps, step_inputs
 
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     started = time.strftime("%Y-%m-%d %H:%M %Z")
-    problems, _ = make_problems("trot", BATCH, 2, 4, seed0=1000, label=f"build {BATCH}")
-    P, options = stack(problems), sized_options(problems)
-
-    def setup(p):
-        lay = _layout.layout(p, options.max_slots, options.max_footholds)
-        z0 = _layout.encode(jaxmpc.Guess(p.xd.at[0].set(p.x0), p.uref), p, lay)
-        return lay, _interior_point.initial_state(z0, p, lay), _interior_point.proximal_weights(p, lay)
-
-    lay, st, prox = jax.jit(jax.vmap(setup))(P)
-    args = (st, P, lay, prox)
-
-    def iterations(branch_free):
-        def one(a):
-            state, p, ll, xx = a
-
-            def body(s, _):
-                s = _interior_point.step(s, p, ll, options, options.max_iterations, xx, branch_free=branch_free)
-                return s._replace(k=jnp.zeros((), jnp.int32), done=jnp.asarray(False)), None
-
-            return lax.scan(body, state, None, length=STEPS)[0].z
-        return one
+    args, options = step_inputs("trot", BATCH, 1000)
 
     def program(width):
         """``width`` members in lock step (vmap), the groups one after another; ``None``: the branched
         iteration one problem at a time."""
         if width is None:
-            return jax.jit(lambda *a: lax.map(iterations(False), a))
+            return jax.jit(lambda *a: lax.map(repeated_steps(options, False, STEPS), a))
 
         def grouped(*a):
             groups = jax.tree_util.tree_map(lambda x: x.reshape((BATCH // width, width) + x.shape[1:]), a)
-            out = lax.map(lambda g: jax.vmap(iterations(True))(g), groups)
+            out = lax.map(lambda g: jax.vmap(repeated_steps(options, True, STEPS))(g), groups)
             return out.reshape((BATCH,) + out.shape[2:])
         return jax.jit(grouped)
 
