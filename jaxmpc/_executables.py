@@ -61,7 +61,7 @@ def call(jitted, *args, **static):
     name), ``args`` its array arguments.  Bit for bit the same result as
     ``jitted`` (the same program).  Kept only in one process with one device.
     """
-    leaves = jax.tree_util.tree_leaves(args)
+    leaves, tree = jax.tree_util.tree_flatten(args)
     static_text = repr(sorted(static.items()))
     if (_folder is None or jax.config.jax_disable_jit or any(isinstance(x, jax.core.Tracer) for x in leaves)
             or " at 0x" in static_text or jax.process_count() > 1 or jax.local_device_count() > 1):
@@ -69,7 +69,7 @@ def call(jitted, *args, **static):
         # that names nothing; with several processes or devices a loaded program would be placed
         # on all of them, not on the one device it was compiled for.
         return jitted(*args, **static)
-    key = _key(jitted, args, static_text)
+    key = _key(jitted, leaves, tree, static_text)
     compiled = _loaded.get(key)
     if compiled is None:
         compiled = _load(key)
@@ -92,8 +92,7 @@ def _compile(jitted, args, static):
         jax.config.update("jax_enable_compilation_cache", before)
 
 
-def _key(jitted, args, static_text: str) -> str:
-    leaves, tree = jax.tree_util.tree_flatten(args)
+def _key(jitted, leaves, tree, static_text: str) -> str:
     device = jax.devices()[0]
     parts = [_source_digest(), _host(), jax.__version__, _jaxlib_version(), jax.default_backend(), device.device_kind,
              device.client.platform_version, str(jax.device_count()), os.environ.get("XLA_FLAGS", ""),
@@ -143,9 +142,7 @@ def _load(key: str):
         compiled = serialize_executable.deserialize_and_load(blob, in_tree, out_tree)
         os.utime(path)  # newest by use, for the pruning in _store
         return compiled
-    except FileNotFoundError:
-        return None
-    except Exception:  # damaged, truncated or written by another build: compile again and replace it
+    except Exception:  # missing, damaged, truncated or written by another build: compile (again)
         return None
 
 
