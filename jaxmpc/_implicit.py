@@ -23,18 +23,26 @@ from jaxmpc._layout import Layout, masks
 from jaxmpc._problem import Problem
 from jaxmpc._rollout import constraints, cost, friction, reach
 from jaxmpc._solver_types import SolverOptions, Status
+from jaxmpc._sqp import run_sqp
 
 __all__ = ["converged", "solve_implicit", "solve_implicit_queue"]
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
 def solve_implicit(options: SolverOptions, z0, problem: Problem, lay: Layout) -> State:
-    """:func:`jaxmpc._interior_point.run`, reverse-differentiated at its solution (not through its iterations)."""
-    return run(z0, problem, lay, options)
+    """:func:`jaxmpc._interior_point.run` (or :func:`jaxmpc._sqp.run_sqp`), reverse-differentiated at its solution.
+
+    Not through its iterations: the solution map is the same whichever method found the solution.
+    """
+    return _run(z0, problem, lay, options)
+
+
+def _run(z0, problem, lay, options: SolverOptions) -> State:
+    return run_sqp(z0, problem, lay, options) if options.method == "sqp" else run(z0, problem, lay, options)
 
 
 def _fwd(options, z0, problem, lay):
-    state = run(z0, problem, lay, options)
+    state = _run(z0, problem, lay, options)
     return state, (state, problem, lay)
 
 

@@ -39,9 +39,8 @@ from jaxmpc._problem import Problem
 from jaxmpc._rollout import constraints, cost_and_constraints
 from jaxmpc._solver_types import SolverOptions, Status
 
-__all__ = ["Direction", "NewtonMatrices", "State", "barrier", "initial_state", "newton_matrices", "padding_diagonal",
-           "proximal_weights",
-           "run", "step"]
+__all__ = ["Direction", "Measures", "NewtonMatrices", "State", "barrier", "initial_state", "measures",
+           "newton_matrices", "padding_diagonal", "predictor_corrector", "proximal_weights", "run", "step"]
 
 
 class Direction(NamedTuple):
@@ -217,6 +216,27 @@ def _max_step(v, dv):
     return jnp.minimum(1.0, jnp.min(ratio))
 
 
+def predictor_corrector(newton, s, lam, con_mask, rows, mu, mu_floor, step_fraction) -> Direction:
+    """Mehrotra's predictor–corrector direction from ``newton(r_c) → (dz, ds, dλ)`` (one factorisation, two solves).
+
+    ``r_c`` is the complementarity target's residual ``sλ − target``; ``rows``
+    the number of real constraint rows, ``mu`` the average complementarity.
+    The barrier target never goes below ``mu_floor``: slacks collapsing to
+    1e-20 would make λ/s overflow the Newton matrix (as IPOPT's μ_min).
+    Fraction to the boundary ``τ = max(step_fraction, 1 − μ)``: near the
+    solution steps approach 1.
+    """
+    dz_a, ds_a, dl_a = newton(s * lam)
+    ap, ad = _max_step(s, ds_a), _max_step(lam, dl_a)
+    mu_aff = jnp.sum(jnp.where(con_mask, (s + ap * ds_a) * (lam + ad * dl_a), 0.0)) / rows
+    sigma = jnp.clip((mu_aff / mu) ** 3, 0.0, 1.0)
+    mu_t = jnp.maximum(sigma * mu, mu_floor)
+    dz, ds, dl = newton(s * lam + ds_a * dl_a - mu_t)
+    tau = jnp.maximum(step_fraction, 1.0 - mu)
+    ap, ad = jnp.minimum(tau * _max_step(s, ds), 1.0), jnp.minimum(tau * _max_step(lam, dl), 1.0)
+    return Direction(dz=dz, ds=ds, dl=dl, primal_step=ap, dual_step=ad, mu_target=mu_t)
+
+
 def _exact_is_good(exact_ok, d_exact: Direction, k_exact):
     """The exact direction is taken without trying Gauss–Newton: it factorised, its fraction-to-the-
     boundary step is not cut short and the line search kept most of it."""
@@ -229,6 +249,45 @@ def _choose(exact_ok, good, d_exact: Direction, k_exact, d_gn: Direction, k_gn):
     exact = good | (exact_ok & (d_exact.primal_step * _BACKTRACK ** k_exact >= d_gn.primal_step * _BACKTRACK ** k_gn))
     pick = lambda a, b: jnp.where(exact, a, b)  # noqa: E731
     return jax.tree_util.tree_map(pick, d_exact, d_gn), pick(k_exact, k_gn), exact
+
+
+class Measures(NamedTuple):
+    """The stopping tests at an iterate (SolverOptions' three tolerances)."""
+
+    stationarity: jnp.ndarray  # () scaled ‖∇_z L‖∞
+    violation: jnp.ndarray  # () max violation, SI units
+    complementarity: jnp.ndarray  # () average complementarity
+    converged: jnp.ndarray  # () bool: all three within tolerance
+    start_gradient: jnp.ndarray  # () ‖∇f‖∞ at the start / _GRADIENT_SCALE
+    rows: jnp.ndarray  # () number of real constraint rows (at least 1)
+    scale: jnp.ndarray  # () the stationarity's scale
+
+
+def measures(der: Derivatives, products, lam, state: State, problem: Problem, lay: Layout,
+             options: SolverOptions) -> Measures:
+    """Stationarity, violation and complementarity (the average of ``products``, per row ``s λ``) at ``der``'s point."""
+    _, con_mask = masks(lay)
+    z = state.z
+    m = jnp.maximum(jnp.sum(con_mask), 1)
+    grad_f = der.grad_l - der.jac_g.T @ lam
+    start_gradient = jnp.where(state.k == 0, jnp.max(jnp.abs(grad_f)) / _GRADIENT_SCALE, state.start_gradient)
+    scale = jnp.maximum(jnp.maximum(1.0, jnp.max(jnp.abs(grad_f))), start_gradient)
+    if jnp.finfo(z.dtype).nmant < 52:
+        # In low precision ∇L carries the round-off of the terms it sums: the
+        # condensed cost gradient (of the size of the cost per unit of z) and
+        # J_gᵀλ, which cancel at a solution.  Scale by them, not by their sum.
+        scale = jnp.maximum(scale, jnp.maximum(jnp.abs(der.f), jnp.max(jnp.abs(der.jac_g.T @ lam))))
+    stat = jnp.max(jnp.abs(der.grad_l)) / scale
+    # Violation in SI units: friction rows are in units of f_s.
+    fs = force_scale(problem)
+    S = lay.slot_stage.shape[0]
+    viol_rows = jnp.maximum(der.g, 0.0) * jnp.concatenate([jnp.full(4 * S, fs), jnp.ones(S, fs.dtype)])
+    viol = jnp.max(jnp.where(con_mask, viol_rows, 0.0))
+    mu = jnp.sum(jnp.where(con_mask, products, 0.0)) / m
+    tol_v, tol_s, tol_c = options.tolerances(z.dtype)
+    converged = (viol <= tol_v) & (stat <= tol_s) & (mu <= tol_c)
+    return Measures(stationarity=stat, violation=viol, complementarity=mu, converged=converged,
+                    start_gradient=start_gradient, rows=m, scale=scale)
 
 
 def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, max_iter: int, prox,
@@ -245,24 +304,10 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
     z, s, lam = state.z, state.s, state.lam
     var_mask, con_mask = masks(lay)
     der = derivatives(z, lam, problem, lay)
-    m = jnp.maximum(jnp.sum(con_mask), 1)
-    grad_f = der.grad_l - der.jac_g.T @ lam
-    start_gradient = jnp.where(state.k == 0, jnp.max(jnp.abs(grad_f)) / _GRADIENT_SCALE, state.start_gradient)
-    scale = jnp.maximum(jnp.maximum(1.0, jnp.max(jnp.abs(grad_f))), start_gradient)
-    if jnp.finfo(z.dtype).nmant < 52:
-        # In low precision ∇L carries the round-off of the terms it sums: the
-        # condensed cost gradient (of the size of the cost per unit of z) and
-        # J_gᵀλ, which cancel at a solution.  Scale by them, not by their sum.
-        scale = jnp.maximum(scale, jnp.maximum(jnp.abs(der.f), jnp.max(jnp.abs(der.jac_g.T @ lam))))
-    stat = jnp.max(jnp.abs(der.grad_l)) / scale
-    # Violation in SI units: friction rows are in units of f_s.
-    fs = force_scale(problem)
-    S = lay.slot_stage.shape[0]
-    viol_rows = jnp.maximum(der.g, 0.0) * jnp.concatenate([jnp.full(4 * S, fs), jnp.ones(S, fs.dtype)])
-    viol = jnp.max(jnp.where(con_mask, viol_rows, 0.0))
-    mu = jnp.sum(jnp.where(con_mask, s * lam, 0.0)) / m
-    tol_v, tol_s, tol_c = options.tolerances(z.dtype)
-    converged = (viol <= tol_v) & (stat <= tol_s) & (mu <= tol_c)
+    meas = measures(der, s * lam, lam, state, problem, lay, options)
+    m, mu, converged, start_gradient = meas.rows, meas.complementarity, meas.converged, meas.start_gradient
+    stat, viol = meas.stationarity, meas.violation
+    tol_c = options.tolerances(z.dtype)[2]
 
     r_p = der.g + s
 
@@ -273,19 +318,7 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
             ds = -r_p - der.jac_g @ dz
             return dz, ds, (-r_c - lam * ds) / s
 
-        # Mehrotra predictor-corrector.
-        dz_a, ds_a, dl_a = newton(s * lam)
-        ap, ad = _max_step(s, ds_a), _max_step(lam, dl_a)
-        mu_aff = jnp.sum(jnp.where(con_mask, (s + ap * ds_a) * (lam + ad * dl_a), 0.0)) / m
-        sigma = jnp.clip((mu_aff / mu) ** 3, 0.0, 1.0)
-        # Never aim below a tenth of the tolerance: slacks collapsing to 1e-20 would
-        # make λ/s overflow the Newton matrix (as IPOPT's μ_min).
-        mu_t = jnp.maximum(sigma * mu, _MU_FLOOR * tol_c)
-        dz, ds, dl = newton(s * lam + ds_a * dl_a - mu_t)
-        # Fraction to the boundary τ = max(τ_min, 1 − μ): near the solution steps approach 1.
-        tau = jnp.maximum(options.step_fraction, 1.0 - mu)
-        ap, ad = jnp.minimum(tau * _max_step(s, ds), 1.0), jnp.minimum(tau * _max_step(lam, dl), 1.0)
-        return Direction(dz=dz, ds=ds, dl=dl, primal_step=ap, dual_step=ad, mu_target=mu_t)
+        return predictor_corrector(newton, s, lam, con_mask, m, mu, _MU_FLOOR * tol_c, options.step_fraction)
 
     # Step acceptance (a one-point filter, after IPOPT's): with θ = ‖g + s‖₁ the primal
     # infeasibility and ψ = f − μ Σ log s the barrier objective, accept the longest of

@@ -60,7 +60,7 @@ def solve_batch(problem: Problem, options: SolverOptions = SolverOptions(), init
 
     Args:
         problem: a batch of problems.
-        options: :class:`SolverOptions` (``unrolled`` falls back to ``vmap(solve)``).
+        options: :class:`SolverOptions` (``unrolled`` and ``method="sqp"`` fall back to ``vmap(solve)``).
         init: optional batch of :class:`Guess`.
         slots: members iterated in lock step.
         active: optional (batch,) bool; inactive members are not solved (status
@@ -71,7 +71,7 @@ def solve_batch(problem: Problem, options: SolverOptions = SolverOptions(), init
     """
     if isinstance(slots, bool) or not isinstance(slots, (int, np.integer)) or slots < 1:
         raise ValueError(f"slots must be a positive integer, got {slots!r}")
-    if options.unrolled:
+    if options.unrolled or options.method != "interior_point":
         return jax.vmap(lambda p, i: solve(p, options, i))(problem, init)
     lay, z0 = jax.vmap(lambda p, i: _start(p, options, i))(problem, init)
     state = solve_implicit_queue(options, int(slots), z0, problem, lay, active)

@@ -9,11 +9,15 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import numbers
 from typing import NamedTuple
 
 import jax.numpy as jnp
 
-__all__ = ["Guess", "Solution", "SolverOptions", "Status"]
+__all__ = ["METHODS", "Guess", "Solution", "SolverOptions", "Status"]
+
+#: The solver methods of :class:`SolverOptions`.
+METHODS = ("interior_point", "sqp")
 
 
 class Status(enum.IntEnum):
@@ -53,6 +57,13 @@ class SolverOptions:
         unrolled: fixed-length loop differentiated through its iterations
             (for checks) instead of implicit differentiation at the solution.
         verbose: print per-iteration progress with ``jax.debug.print``.
+        method: ``"interior_point"`` (default): the primal-dual interior point on
+            the nonlinear problem, one Newton step per iteration;
+            ``"sqp"``: sequential quadratic programming, each iteration one
+            quadratic model of the problem solved by the same interior point
+            (``max_iterations`` then counts the quadratic programs; 1 is the
+            real-time iteration of a closed loop).  See ``docs/solver.md``.
+        qp_iterations: iteration cap of each quadratic program (``"sqp"``).
         low_precision_tolerance: dtype behaviour.  In a dtype with fewer than
             53 mantissa bits (float32, bfloat16) each tolerance above is
             raised to at least this value: float32 resolves ~1e-7 relative,
@@ -70,7 +81,21 @@ class SolverOptions:
     step_fraction: float = 0.995
     unrolled: bool = False
     verbose: bool = False
+    method: str = "interior_point"
+    qp_iterations: int = 30
     low_precision_tolerance: float = 1e-3
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"SolverOptions.method must be one of {', '.join(map(repr, METHODS))}, "
+                             f"got {self.method!r}")
+        if self.method == "sqp" and self.unrolled:
+            raise ValueError("SolverOptions.unrolled is for the interior point; method='sqp' differentiates "
+                             "at the solution only")
+        for name, least in (("max_iterations", 0), ("qp_iterations", 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < least:
+                raise ValueError(f"SolverOptions.{name} must be an integer ≥ {least}, got {value!r}")
 
     def tolerances(self, dtype) -> tuple[float, float, float]:
         """``(violation, stationarity, complementarity)`` tolerances in use for ``dtype``."""

@@ -47,11 +47,12 @@ def _rebuild(d):
     return rebuild(d)
 
 
+@pytest.mark.parametrize("method", ["interior_point", "sqp"])
 @pytest.mark.parametrize("ref", REFERENCES)
-def test_reference_optimum(ref, reference):
+def test_reference_optimum(ref, method, reference):
     d = reference(ref)
     p = _rebuild(d)
-    sol = jaxmpc.solve_problem(p)
+    sol = jaxmpc.solve_problem(p, jaxmpc.SolverOptions(method=method))
     assert int(sol.status) == jaxmpc.Status.SUCCESS, jaxmpc.Status(int(sol.status)).message
     np.testing.assert_allclose(float(sol.objective), float(d["sol_obj"]), rtol=REF_OBJ_RTOL)
     np.testing.assert_allclose(np.asarray(sol.U), d["sol_U"], atol=REF_U_ATOL)
