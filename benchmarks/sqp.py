@@ -146,10 +146,10 @@ def main(argv=None) -> int:
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     started = time.strftime("%Y-%m-%d %H:%M %Z")
+    info = _machine.machine_info()  # at the start: the commit is the code that runs, whatever is edited meanwhile
     t_start = time.perf_counter()
     loop = closed_loop_rows(args.batch)
     cold = cold_rows()
-    info = _machine.machine_info()
     base = loop[0]
     lines = [
         "# SQP against the interior point", "",

@@ -139,3 +139,22 @@ def test_sqp_gradient_is_the_interior_points():
 def test_bad_solver_options_are_rejected(kwargs, word):
     with pytest.raises(ValueError, match=word):
         jaxmpc.SolverOptions(**kwargs)
+
+
+def test_real_time_iteration_recovers_from_the_paper_push():
+    """The closed loop with one quadratic program per phase, warm from the shifted plan (Sec. IV-C's push)."""
+    push = (-23.1, 8.25, 0.0)  # N s
+    scenario = jaxmpc.standing_start("trot", 0.5, pushes=jaxmpc.make_pushes([1.0], [push]))
+    config = jaxmpc.LoopConfig(duration=3.0, seed="warm", on_failure="iterate",
+                               solver=jaxmpc.SolverOptions(method="sqp", max_iterations=1))
+    rollout = jaxmpc.simulate(scenario, config)
+    s = jaxmpc.summary(rollout)
+    assert not s["fallen"]
+    log = rollout.log
+    assert np.all(np.asarray(log.iterations)[np.asarray(log.running)] == 1)
+    assert np.max(np.abs(np.asarray(log.push))) > 20  # the push was applied
+    # The bound of the interior point's loop (tests/test_closed_loop.py::test_push_recovers):
+    # back to the commanded 0.5 m/s within 0.05 m/s at the phase starts after 2.5 s.
+    t = np.asarray(log.time)
+    speeds = np.asarray(log.measured)[(t >= 2.5) & np.asarray(log.running), 6]
+    assert speeds.size and np.all(np.abs(speeds - 0.5) <= 0.05), speeds
