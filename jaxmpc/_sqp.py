@@ -11,10 +11,9 @@ of (11) with friction (24) (linear, so exact) and reach (23) (linearised),
 by the primal-dual interior point of :mod:`jaxmpc._interior_point`
 (Mehrotra predictor–corrector) whose iterations reuse ``H`` and ``J_g``: each
 costs a Newton matrix ``H + J_gᵀ diag(λ/s) J_g`` and its Cholesky, not a new
-evaluation of the problem.  The step is the full step ``z + d`` with the
-quadratic program's slacks and multipliers (no line search: the closed loop's
-warm starts begin near a solution; from a cold start the cap and the status
-say when that was not enough).
+evaluation of the problem.  The step along ``d`` (and to the program's slacks
+and multipliers) is accepted by the interior point's one-point filter on the
+objective, from the full step down.
 
 ``H`` is the exact Lagrangian Hessian with the proximal term of
 :func:`jaxmpc._interior_point.proximal_weights` where that is positive
@@ -38,10 +37,11 @@ from jax import lax
 
 from jaxmpc import _linalg
 from jaxmpc._condensed import Derivatives, derivatives
-# The line search's constants are the interior point's (one filter, one set of numbers).
-from jaxmpc._interior_point import (_ARMIJO, _BACKTRACK, _FILTER_MARGIN, _LINE_SEARCH_STEPS, _ROUND_OFF, _THETA_MIN,
-                                    State, barrier, initial_state, measures, newton_matrices, padding_diagonal,
-                                    predictor_corrector, proximal_weights)
+# The line search's constants, the damping and the regularisation are the interior point's
+# (one filter, one set of numbers).
+from jaxmpc._interior_point import (_ARMIJO, _BACKTRACK, _FILTER_MARGIN, _GN_DAMPING, _LINE_SEARCH_STEPS,
+                                    _REGULARISATION, _ROUND_OFF, _THETA_MIN, State, barrier, initial_state, measures,
+                                    padding_diagonal, predictor_corrector, proximal_weights)
 from jaxmpc._layout import Layout, force_scale, masks
 from jaxmpc._problem import Problem
 from jaxmpc._rollout import cost_and_constraints
@@ -89,7 +89,7 @@ def solve_qp(qp: QuadraticProgram, s0, lam0, var_mask, con_mask, scale, fs, opti
     S = con_mask.shape[0] // 5
     si = jnp.concatenate([jnp.full(4 * S, fs), jnp.ones(S, fs.dtype)])  # rows in SI units
     base = qp.hess + padding_diagonal(var_mask)
-    base = base + 1e-10 * jnp.diag(jnp.abs(jnp.diag(base)) + 1.0)
+    base = base + _REGULARISATION * jnp.diag(jnp.abs(jnp.diag(base)) + 1.0)  # as the interior point's
     jac = qp.jac
 
     def residuals(st: _QPState):
@@ -125,13 +125,12 @@ def solve_qp(qp: QuadraticProgram, s0, lam0, var_mask, con_mask, scale, fs, opti
     return out.d, out.s, out.lam, out.k, ok
 
 
-def _hessian(der: Derivatives, s, lam, var_mask, prox):
+def _hessian(der: Derivatives, var_mask, prox):
     """The exact Hessian with the proximal term where it is positive definite, else damped Gauss–Newton."""
-    mats = newton_matrices(der, jnp.ones_like(s), jnp.zeros_like(lam), var_mask, prox)  # no barrier block
-    exact = der.hess_l + jnp.diag(jnp.diag(mats.prox))
+    exact = der.hess_l + jnp.diag(prox)
     trial = _linalg.factor(exact + padding_diagonal(var_mask))
     exact_ok = jnp.all(jnp.isfinite(trial.L))
-    return jnp.where(exact_ok, exact, der.hess_gn + mats.damping), exact_ok
+    return jnp.where(exact_ok, exact, der.hess_gn + _GN_DAMPING * jnp.diag(var_mask.astype(exact.dtype))), exact_ok
 
 
 def _record(state: State, meas, z_new, s_new, lam_new, options: SolverOptions) -> State:
@@ -171,7 +170,7 @@ def _sqp_step(state: State, problem: Problem, lay: Layout, options: SolverOption
     z, s, lam = state.z, state.s, state.lam
     var_mask, con_mask = masks(lay)
     der, meas = _measured(state, problem, lay, options)
-    hess, exact = _hessian(der, s, lam, var_mask, prox)
+    hess, exact = _hessian(der, var_mask, prox)
     qp = QuadraticProgram(hess=hess, grad=der.grad_l - der.jac_g.T @ lam, g=der.g, jac=der.jac_g)
     floor = jnp.where(state.k == 0, 0.0, _QP_WARM_FLOOR)  # the first program starts from run's central point
     s0 = jnp.where(con_mask, jnp.maximum(s, floor), 1.0)

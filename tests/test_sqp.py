@@ -56,7 +56,7 @@ def _first_qp(p):
     state = _interior_point.initial_state(z0, p, lay)
     var_mask, con_mask = _layout.masks(lay)
     der = _condensed.derivatives(z0, state.lam, p, lay)
-    hess, _ = _sqp._hessian(der, state.s, state.lam, var_mask, _interior_point.proximal_weights(p, lay))
+    hess, _ = _sqp._hessian(der, var_mask, _interior_point.proximal_weights(p, lay))
     qp = _sqp.QuadraticProgram(hess=hess, grad=der.grad_l - der.jac_g.T @ state.lam, g=der.g, jac=der.jac_g)
     d, _, lam, k, ok = _sqp.solve_qp(qp, state.s, state.lam, var_mask, con_mask, jnp.asarray(1.0),
                                      _layout.force_scale(p), T8, z0.dtype)
