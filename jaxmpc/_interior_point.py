@@ -39,8 +39,9 @@ from jaxmpc._problem import Problem
 from jaxmpc._rollout import constraints, cost_and_constraints
 from jaxmpc._solver_types import SolverOptions, Status
 
-__all__ = ["Direction", "Measures", "NewtonMatrices", "State", "barrier", "initial_state", "measures",
-           "newton_matrices", "padding_diagonal", "predictor_corrector", "proximal_weights", "run", "step"]
+__all__ = ["Direction", "Measures", "NewtonMatrices", "State", "advance", "barrier", "first_acceptable",
+           "initial_state", "measures", "newton_matrices", "padding_diagonal", "predictor_corrector",
+           "proximal_weights", "row_units", "run", "step"]
 
 
 class Direction(NamedTuple):
@@ -237,6 +238,29 @@ def predictor_corrector(newton, s, lam, con_mask, rows, mu, mu_floor, step_fract
     return Direction(dz=dz, ds=ds, dl=dl, primal_step=ap, dual_step=ad, mu_target=mu_t)
 
 
+def first_acceptable(acceptable, alphas, usable=True):
+    """Index of the first of the step lengths ``alphas`` that ``acceptable`` takes (the last one if none is).
+
+    Tried one at a time (a while loop: one problem at a time it stops at the
+    first acceptable one); ``usable=False`` tries none.
+    """
+    def untried(c):
+        return usable & ~c[1] & (c[0] < alphas.shape[0] - 1)
+
+    def next_candidate(c):
+        return c[0] + 1, acceptable(alphas[c[0] + 1])
+
+    # From index −1, so that the first candidate is tried inside the loop: the trial
+    # point's evaluation is traced once, not twice.
+    k, _ = lax.while_loop(untried, next_candidate, (jnp.full((), -1, jnp.int32), jnp.asarray(False)))
+    return jnp.maximum(k, 0)
+
+
+def row_units(fs, slots: int):
+    """(5·slots,) factor from the scaled constraint rows to SI units: friction rows are in units of f_s."""
+    return jnp.concatenate([jnp.full(4 * slots, fs), jnp.ones(slots, fs.dtype)])
+
+
 def _exact_is_good(exact_ok, d_exact: Direction, k_exact):
     """The exact direction is taken without trying Gauss–Newton: it factorised, its fraction-to-the-
     boundary step is not cut short and the line search kept most of it."""
@@ -281,7 +305,7 @@ def measures(der: Derivatives, products, lam, state: State, problem: Problem, la
     # Violation in SI units: friction rows are in units of f_s.
     fs = force_scale(problem)
     S = lay.slot_stage.shape[0]
-    viol_rows = jnp.maximum(der.g, 0.0) * jnp.concatenate([jnp.full(4 * S, fs), jnp.ones(S, fs.dtype)])
+    viol_rows = jnp.maximum(der.g, 0.0) * row_units(fs, S)
     viol = jnp.max(jnp.where(con_mask, viol_rows, 0.0))
     mu = jnp.sum(jnp.where(con_mask, products, 0.0)) / m
     tol_v, tol_s, tol_c = options.tolerances(z.dtype)
@@ -305,8 +329,7 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
     var_mask, con_mask = masks(lay)
     der = derivatives(z, lam, problem, lay)
     meas = measures(der, s * lam, lam, state, problem, lay, options)
-    m, mu, converged, start_gradient = meas.rows, meas.complementarity, meas.converged, meas.start_gradient
-    stat, viol = meas.stationarity, meas.violation
+    m, mu = meas.rows, meas.complementarity
     tol_c = options.tolerances(z.dtype)[2]
 
     r_p = der.g + s
@@ -352,18 +375,7 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
 
     def line_search(d, usable=True):
         """Index of the first acceptable candidate step (the last one if none is)."""
-        acceptable, alphas = acceptance(d)
-
-        def untried(c):
-            return usable & ~c[1] & (c[0] < _LINE_SEARCH_STEPS - 1)
-
-        def next_candidate(c):
-            return c[0] + 1, acceptable(alphas[c[0] + 1])
-
-        # From index −1, so that the first candidate is tried inside the loop: the trial
-        # point's evaluation is traced once, not twice.
-        k_ls, _ = lax.while_loop(untried, next_candidate, (jnp.full((), -1, jnp.int32), jnp.asarray(False)))
-        return jnp.maximum(k_ls, 0)
+        return first_acceptable(*acceptance(d), usable=usable)
 
     def ladder(d):
         """Index of the first acceptable candidate step (the last one if none is), all candidates evaluated at once."""
@@ -419,21 +431,31 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
     lam_new = jnp.where(con_mask, lam + ad * dl, 0.0)
     z_new = z + ap * dz
     s_new = jnp.where(con_mask, s + ap * ds, 1.0)
-    finite = jnp.all(jnp.isfinite(z_new)) & jnp.all(jnp.isfinite(s_new)) & jnp.all(jnp.isfinite(lam_new))
-    last = state.k >= max_iter
-    stop = converged | last | ~finite
-    move = ~state.done & ~stop
     if options.verbose:
         jax.debug.print("iter {k:2d}  f {f:.9e}  viol {v:.2e}  stat {st:.2e}  comp {c:.2e}  step {ap:.3f}/{ad:.3f}"
-                        "  {h}", k=state.k, f=der.f, v=viol, st=stat, c=mu, ap=ap, ad=ad, h=exact)
-    status = jnp.where(converged, Status.SUCCESS, jnp.where(~finite, Status.NONFINITE, Status.MAX_ITERATIONS))
+                        "  {h}", k=state.k, f=der.f, v=meas.violation, st=meas.stationarity, c=meas.complementarity,
+                        ap=ap, ad=ad, h=exact)
+    return advance(state, meas, z_new, s_new, lam_new, max_iter)
+
+
+def advance(state: State, meas: Measures, z_new, s_new, lam_new, max_iter: int) -> State:
+    """The next :class:`State`: the new iterate unless the tests at the current one stop it (masked per member).
+
+    Stops when converged, at ``max_iter`` or when the new iterate is not
+    finite; once done, nothing changes (under ``vmap`` every member freezes on
+    its own).
+    """
+    finite = jnp.all(jnp.isfinite(z_new)) & jnp.all(jnp.isfinite(s_new)) & jnp.all(jnp.isfinite(lam_new))
+    stop = meas.converged | (state.k >= max_iter) | ~finite
+    move = ~state.done & ~stop
+    status = jnp.where(meas.converged, Status.SUCCESS, jnp.where(~finite, Status.NONFINITE, Status.MAX_ITERATIONS))
     return State(
-        z=jnp.where(move, z_new, z), s=jnp.where(move, s_new, s), lam=jnp.where(move, lam_new, lam),
-        k=state.k + move.astype(jnp.int32), done=state.done | stop,
+        z=jnp.where(move, z_new, state.z), s=jnp.where(move, s_new, state.s),
+        lam=jnp.where(move, lam_new, state.lam), k=state.k + move.astype(jnp.int32), done=state.done | stop,
         status=jnp.where(state.done, state.status, status).astype(jnp.int32),
-        stationarity=jnp.where(state.done, state.stationarity, stat),
-        complementarity=jnp.where(state.done, state.complementarity, mu),
-        start_gradient=start_gradient,
+        stationarity=jnp.where(state.done, state.stationarity, meas.stationarity),
+        complementarity=jnp.where(state.done, state.complementarity, meas.complementarity),
+        start_gradient=meas.start_gradient,
     )
 
 

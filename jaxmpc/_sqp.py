@@ -40,12 +40,13 @@ from jaxmpc._condensed import Derivatives, derivatives
 # The line search's constants, the damping and the regularisation are the interior point's
 # (one filter, one set of numbers).
 from jaxmpc._interior_point import (_ARMIJO, _BACKTRACK, _FILTER_MARGIN, _GN_DAMPING, _LINE_SEARCH_STEPS,
-                                    _REGULARISATION, _ROUND_OFF, _THETA_MIN, State, barrier, initial_state, measures,
-                                    padding_diagonal, predictor_corrector, proximal_weights)
+                                    _REGULARISATION, _ROUND_OFF, _THETA_MIN, State, advance, barrier, first_acceptable,
+                                    initial_state, measures, padding_diagonal, predictor_corrector, proximal_weights,
+                                    row_units)
 from jaxmpc._layout import Layout, force_scale, masks
 from jaxmpc._problem import Problem
 from jaxmpc._rollout import cost_and_constraints
-from jaxmpc._solver_types import SolverOptions, Status
+from jaxmpc._solver_types import SolverOptions
 
 __all__ = ["QuadraticProgram", "run_sqp", "solve_qp"]
 
@@ -87,21 +88,22 @@ def solve_qp(qp: QuadraticProgram, s0, lam0, var_mask, con_mask, scale, fs, opti
     tol_v, tol_s, tol_c = (_QP_ACCURACY * t for t in options.tolerances(dtype))
     m = jnp.maximum(jnp.sum(con_mask), 1)
     S = con_mask.shape[0] // 5
-    si = jnp.concatenate([jnp.full(4 * S, fs), jnp.ones(S, fs.dtype)])  # rows in SI units
+    si = row_units(fs, S)
     base = qp.hess + padding_diagonal(var_mask)
     base = base + _REGULARISATION * jnp.diag(jnp.abs(jnp.diag(base)) + 1.0)  # as the interior point's
     jac = qp.jac
 
     def residuals(st: _QPState):
+        """``(r_d, r_p, μ, solved)``: dual and primal residuals, complementarity, and the three within tolerance."""
         r_d = jnp.where(var_mask, qp.grad + qp.hess @ st.d + jac.T @ st.lam, 0.0)
         r_p = jnp.where(con_mask, qp.g + jac @ st.d + st.s, 0.0)
         mu = jnp.sum(jnp.where(con_mask, st.s * st.lam, 0.0)) / m
-        return r_d, r_p, mu
+        solved = (jnp.max(jnp.abs(r_d)) <= tol_s * scale) & (jnp.max(jnp.abs(r_p) * si) <= tol_v) & (mu <= tol_c)
+        return r_d, r_p, mu, solved
 
     def body(st: _QPState) -> _QPState:
-        r_d, r_p, mu = residuals(st)
+        r_d, r_p, mu, ok = residuals(st)
         s, lam = st.s, st.lam
-        ok = (jnp.max(jnp.abs(r_d)) <= tol_s * scale) & (jnp.max(jnp.abs(r_p) * si) <= tol_v) & (mu <= tol_c)
         fac = _linalg.factor(base + barrier(jac, lam / s, n))
 
         def newton(r_c):
@@ -120,9 +122,7 @@ def solve_qp(qp: QuadraticProgram, s0, lam0, var_mask, con_mask, scale, fs, opti
 
     start = _QPState(d=jnp.zeros(n, dtype), s=s0, lam=lam0, k=jnp.zeros((), jnp.int32), done=jnp.asarray(False))
     out = lax.while_loop(lambda st: ~st.done, body, start)
-    r_d, r_p, mu = residuals(out)
-    ok = (jnp.max(jnp.abs(r_d)) <= tol_s * scale) & (jnp.max(jnp.abs(r_p) * si) <= tol_v) & (mu <= tol_c)
-    return out.d, out.s, out.lam, out.k, ok
+    return out.d, out.s, out.lam, out.k, residuals(out)[3]
 
 
 def _hessian(der: Derivatives, var_mask, prox):
@@ -131,22 +131,6 @@ def _hessian(der: Derivatives, var_mask, prox):
     trial = _linalg.factor(exact + padding_diagonal(var_mask))
     exact_ok = jnp.all(jnp.isfinite(trial.L))
     return jnp.where(exact_ok, exact, der.hess_gn + _GN_DAMPING * jnp.diag(var_mask.astype(exact.dtype))), exact_ok
-
-
-def _record(state: State, meas, z_new, s_new, lam_new, options: SolverOptions) -> State:
-    """The next :class:`State`: moved to the new iterate unless stopped (masked like the interior point's)."""
-    finite = jnp.all(jnp.isfinite(z_new)) & jnp.all(jnp.isfinite(s_new)) & jnp.all(jnp.isfinite(lam_new))
-    stop = meas.converged | (state.k >= options.max_iterations) | ~finite
-    move = ~state.done & ~stop
-    status = jnp.where(meas.converged, Status.SUCCESS, jnp.where(~finite, Status.NONFINITE, Status.MAX_ITERATIONS))
-    return State(
-        z=jnp.where(move, z_new, state.z), s=jnp.where(move, s_new, state.s),
-        lam=jnp.where(move, lam_new, state.lam), k=state.k + move.astype(jnp.int32), done=state.done | stop,
-        status=jnp.where(state.done, state.status, status).astype(jnp.int32),
-        stationarity=jnp.where(state.done, state.stationarity, meas.stationarity),
-        complementarity=jnp.where(state.done, state.complementarity, meas.complementarity),
-        start_gradient=meas.start_gradient,
-    )
 
 
 def _measured(state: State, problem: Problem, lay: Layout, options: SolverOptions):
@@ -162,7 +146,7 @@ def _measured(state: State, problem: Problem, lay: Layout, options: SolverOption
 def _last(state: State, problem: Problem, lay: Layout, options: SolverOptions) -> State:
     """At the cap: only the stopping tests (XLA drops the Hessians, which nothing here uses)."""
     _, meas = _measured(state, problem, lay, options)
-    return _record(state, meas, state.z, state.s, state.lam, options)
+    return advance(state, meas, state.z, state.s, state.lam, options.max_iterations)
 
 
 def _sqp_step(state: State, problem: Problem, lay: Layout, options: SolverOptions, prox) -> State:
@@ -182,7 +166,8 @@ def _sqp_step(state: State, problem: Problem, lay: Layout, options: SolverOption
                         k=state.k, f=der.f, v=meas.violation, st=meas.stationarity, c=meas.complementarity, q=qp_k,
                         ok=qp_ok, h=exact)
     alpha = _step_length(der, qp.grad, z, d, con_mask, problem, lay)
-    return _record(state, meas, z + alpha * d, s + alpha * (s_new - s), lam + alpha * (lam_new - lam), options)
+    return advance(state, meas, z + alpha * d, s + alpha * (s_new - s), lam + alpha * (lam_new - lam),
+                   options.max_iterations)
 
 
 def _step_length(der: Derivatives, grad_f, z, d, con_mask, problem: Problem, lay: Layout):
@@ -207,14 +192,8 @@ def _step_length(der: Derivatives, grad_f, z, d, con_mask, problem: Problem, lay
         lenient = (theta_a <= (1 - _FILTER_MARGIN) * theta0) | (f_a <= der.f - _FILTER_MARGIN * theta0)
         return jnp.where(feasible & (slope < 0), armijo, lenient | armijo) & jnp.isfinite(f_a)
 
-    def untried(c):
-        return ~c[1] & (c[0] < _LINE_SEARCH_STEPS - 1)
-
-    def next_candidate(c):
-        return c[0] + 1, acceptable(_BACKTRACK ** (c[0] + 1).astype(z.dtype))
-
-    k, _ = lax.while_loop(untried, next_candidate, (jnp.full((), -1, jnp.int32), jnp.asarray(False)))
-    return _BACKTRACK ** jnp.maximum(k, 0).astype(z.dtype)
+    alphas = _BACKTRACK ** jnp.arange(_LINE_SEARCH_STEPS, dtype=z.dtype)
+    return alphas[first_acceptable(acceptable, alphas)]
 
 
 def run_sqp(z0, problem: Problem, lay: Layout, options: SolverOptions) -> State:
