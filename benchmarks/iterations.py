@@ -206,6 +206,9 @@ def main(argv=None) -> int:
     if argv[:1] == ["--worker"]:
         print(json.dumps(warm_worker() if argv[1] == "warm" else worker(argv[1])))
         return 0
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # as in the workers, so that the machine table says so
     from benchmarks import _machine
 
     started = time.strftime("%Y-%m-%d %H:%M %Z")
