@@ -23,10 +23,10 @@ compile); two workers at a time.
    Hessian removed altogether (Gauss–Newton every iteration).
 3. Warm starts: 100 trot problems, each solved once, then a similar problem
    (same gait, phase and command, the measured state moved by up to 5 mm,
-   0.02 rad, 0.05 m/s, 0.05 rad/s) solved cold, from the first solution's free
-   variables (what the library's ``Guess`` gives), and from its free variables
-   *and* multipliers (a primal–dual warm start built by hand here: slacks
-   max(−g, δ), multipliers max(λ, δ), δ = 1e-3).
+   0.02 rad, 0.05 m/s, 0.05 rad/s) solved cold, from the first solution's
+   ``X`` and ``U`` (``Guess(X, U)``), and from those *and* its multipliers
+   (``Guess(X, U, friction_multiplier, reach_multiplier)``, a primal–dual
+   warm start); objectives compared with the cold solve's.
 
 Writes the ``iterations`` section of ``benchmarks/RESULTS.md``.
 """
@@ -49,7 +49,6 @@ if str(ROOT) not in sys.path:
 GAITS = ("trot", "bound")
 N_PROBLEMS = 200
 N_WARM = 100
-WARM_FLOOR = 1e-3
 
 # name → (what it changes, SolverOptions fields, _interior_point constants)
 VARIANTS = {
@@ -147,50 +146,30 @@ def warm_worker() -> dict:
 
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
-    from jax import lax
 
     import jaxmpc
-    from jaxmpc import _interior_point as ip
-    from jaxmpc import _solver
-    from jaxmpc._layout import masks
-    from jaxmpc._rollout import constraints
 
-    options = jaxmpc.SolverOptions()
     P = _problems("trot", N_WARM, 40000)
     rng = np.random.default_rng(7)
     x0 = np.asarray(P.x0).copy()
     for lo, hi, size in ((0, 3, 5e-3), (3, 6, 0.02), (6, 9, 0.05), (9, 12, 0.05)):
         x0[:, lo:hi] += rng.uniform(-size, size, (N_WARM, hi - lo))
     Q = P._replace(x0=jnp.asarray(x0))
-
-    def run(state, p, lay):
-        prox = ip.proximal_weights(p, lay)
-        return lax.while_loop(lambda st: ~st.done,
-                              lambda st: ip.step(st, p, lay, options, options.max_iterations, prox), state)
-
-    def first(p):
-        lay, z0 = _solver._start(p, options, None)
-        return run(ip.initial_state(z0, p, lay), p, lay)
-
-    def second(p, prev, mode):
-        lay, z0 = _solver._start(p, options, None)
-        _, con = masks(lay)
-        z = jnp.where(mode == 0, z0, prev.z)
-        start = ip.initial_state(z, p, lay)
-        s_warm = jnp.where(con, jnp.maximum(-constraints(z, p, lay), WARM_FLOOR), 1.0)
-        l_warm = jnp.where(con, jnp.maximum(prev.lam, WARM_FLOOR), 0.0)
-        dual = mode == 2
-        start = start._replace(s=jnp.where(dual, s_warm, start.s), lam=jnp.where(dual, l_warm, start.lam))
-        return run(start, p, lay)
-
-    prev = jax.jit(lambda P: lax.map(first, P))(P)
-    again = jax.jit(lambda Q, prev, mode: lax.map(lambda a: second(a[0], a[1], mode), (Q, prev)))
-    out = {"first": float(np.mean(np.asarray(prev.k)))}
-    for mode, label in enumerate(("cold", "primal", "primal-dual")):
-        st = again(Q, prev, mode)
-        it = np.asarray(st.k)
-        out[label] = {"mean": float(it.mean()), "max": int(it.max()),
-                      "success": int(np.sum(np.asarray(st.status) == 0)), "n": int(it.size)}
+    prev = jaxmpc.solve_problem(P, chunk=1)
+    starts = {"cold": None, "primal": jaxmpc.Guess(prev.X, prev.U),
+              "primal-dual": jaxmpc.Guess(prev.X, prev.U, prev.friction_multiplier, prev.reach_multiplier)}
+    out = {"first": float(np.mean(np.asarray(prev.iterations)))}
+    cold = None
+    for label, init in starts.items():
+        sol = jaxmpc.solve_problem(Q, init=init, chunk=1)
+        it = np.asarray(sol.iterations)
+        ok = np.asarray(sol.status) == 0
+        obj = np.asarray(sol.objective)
+        cold = obj if cold is None else cold
+        both = ok & np.isfinite(cold)
+        gap = np.abs(obj[both] - cold[both]) / np.abs(cold[both])
+        out[label] = {"mean": float(it.mean()), "max": int(it.max()), "success": int(ok.sum()), "n": int(it.size),
+                      "gap": float(gap.max()), "apart": int(np.sum(gap > 1e-6))}
     return out
 
 
@@ -248,13 +227,16 @@ def main(argv=None) -> int:
     lines += ["", f"Warm starts: {N_WARM} perturbed trot problems solved once ({w['first']:.2f} iterations on "
               "average), then a similar problem each (same gait, phase and command; measured state moved by up "
               "to 5 mm, 0.02 rad, 0.05 m/s, 0.05 rad/s):", "",
-              "| start of the second solve | iterations mean | max | SUCCESS |", "| --- | --- | --- | --- |"]
-    labels = {"cold": "cold, case-D seed", "primal": "previous free variables (`Guess`: slacks and multipliers "
-              "restart central)", "primal-dual": f"previous free variables and multipliers (slacks max(−g, "
-              f"{WARM_FLOOR:g}), multipliers max(λ, {WARM_FLOOR:g}); built here, not in the library)"}
+              "| start of the second solve | iterations mean | max | SUCCESS | largest objective gap to the cold "
+              "solve (relative) | problems more than 1e-6 apart (another local minimum) |",
+              "| --- | --- | --- | --- | --- | --- |"]
+    labels = {"cold": "cold, case-D seed", "primal": "the first solution's `X`, `U` (`Guess(X, U)`: slacks and "
+              "multipliers restart central)", "primal-dual": "… and its multipliers (`Guess(X, U, "
+              "friction_multiplier, reach_multiplier)`: slacks max(−g, 1e-3), multipliers max(λ, 1e-3))"}
     for key, label in labels.items():
         r = w[key]
-        lines.append(f"| {label} | {r['mean']:.2f} | {r['max']} | {r['success']}/{r['n']} |")
+        lines.append(f"| {label} | {r['mean']:.2f} | {r['max']} | {r['success']}/{r['n']} | {r['gap']:.1e} | "
+                     f"{r['apart']} |")
     _machine.write_section(ROOT / "benchmarks" / "RESULTS.md", "iterations", "\n".join(lines))
     print("\n".join(lines))
     return 0

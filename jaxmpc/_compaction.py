@@ -42,7 +42,8 @@ def _take(tree, index):
     return jax.tree_util.tree_map(lambda a: a[index], tree)
 
 
-def run_queue(z0, problem, lay, options: SolverOptions, slots: int, active=None, every: int = EVERY) -> State:
+def run_queue(z0, problem, lay, options: SolverOptions, slots: int, active=None, every: int = EVERY,
+              lam0=None) -> State:
     """:func:`jaxmpc._interior_point.run` for a batch (leading axis N of every argument), ``slots`` at a time.
 
     Args:
@@ -52,6 +53,7 @@ def run_queue(z0, problem, lay, options: SolverOptions, slots: int, active=None,
         active: optional (N,) bool; an inactive member is never solved and
             gets its starting state (done, status ``MAX_ITERATIONS``, 0 iterations).
         every: iterations per round.
+        lam0: optional batched warm multipliers (:func:`jaxmpc._interior_point.initial_state`).
 
     Returns:
         The final :class:`State` of every member (leading axis N).
@@ -59,7 +61,7 @@ def run_queue(z0, problem, lay, options: SolverOptions, slots: int, active=None,
     n = z0.shape[0]
     width = max(1, min(int(slots), n))
     max_iter = options.max_iterations
-    start = jax.vmap(initial_state)(z0, problem, lay)
+    start = jax.vmap(initial_state)(z0, problem, lay, lam0)
     prox = jax.vmap(proximal_weights)(problem, lay)
     if active is None:
         order, n_active = jnp.arange(n, dtype=jnp.int32), jnp.asarray(n, jnp.int32)

@@ -29,20 +29,22 @@ __all__ = ["converged", "solve_implicit", "solve_implicit_queue"]
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
-def solve_implicit(options: SolverOptions, z0, problem: Problem, lay: Layout) -> State:
+def solve_implicit(options: SolverOptions, z0, problem: Problem, lay: Layout, lam0) -> State:
     """:func:`jaxmpc._interior_point.run` (or :func:`jaxmpc._sqp.run_sqp`), reverse-differentiated at its solution.
 
-    Not through its iterations: the solution map is the same whichever method found the solution.
+    Not through its iterations: the solution map is the same whichever method found the solution
+    (and from whichever start: ``z0`` and the warm multipliers ``lam0``, or ``None``, get no cotangent).
     """
-    return _run(z0, problem, lay, options)
+    return _run(z0, problem, lay, options, lam0)
 
 
-def _run(z0, problem, lay, options: SolverOptions) -> State:
-    return run_sqp(z0, problem, lay, options) if options.method == "sqp" else run(z0, problem, lay, options)
+def _run(z0, problem, lay, options: SolverOptions, lam0) -> State:
+    method = run_sqp if options.method == "sqp" else run
+    return method(z0, problem, lay, options, lam0)
 
 
-def _fwd(options, z0, problem, lay):
-    state = _run(z0, problem, lay, options)
+def _fwd(options, z0, problem, lay, lam0):
+    state = _run(z0, problem, lay, options, lam0)
     return state, (state, problem, lay)
 
 
@@ -99,7 +101,7 @@ def converged(state: State, lay: Layout):
 
 def _bwd(options, res, cot):
     del options
-    return None, _problem_cotangent(*res, cot.z), None
+    return None, _problem_cotangent(*res, cot.z), None, None
 
 
 def _problem_cotangent(state: State, problem: Problem, lay: Layout, cot_z):
@@ -137,24 +139,25 @@ solve_implicit.defvjp(_fwd, _bwd)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
-def solve_implicit_queue(options: SolverOptions, slots: int, z0, problem: Problem, lay: Layout, active) -> State:
+def solve_implicit_queue(options: SolverOptions, slots: int, z0, problem: Problem, lay: Layout, active,
+                         lam0) -> State:
     """:func:`jaxmpc._compaction.run_queue` over a batch, reverse-differentiated at each member's solution.
 
     The solution map of a member does not depend on how its iterates were
     scheduled, so the backward pass is :func:`solve_implicit`'s, vmapped.
     """
-    return run_queue(z0, problem, lay, options, slots, active)
+    return run_queue(z0, problem, lay, options, slots, active, lam0=lam0)
 
 
-def _fwd_queue(options, slots, z0, problem, lay, active):
-    state = run_queue(z0, problem, lay, options, slots, active)
+def _fwd_queue(options, slots, z0, problem, lay, active, lam0):
+    state = run_queue(z0, problem, lay, options, slots, active, lam0=lam0)
     return state, (state, problem, lay)
 
 
 def _bwd_queue(options, slots, res, cot):
     del options, slots
     p_bar = jax.vmap(_problem_cotangent)(*res, cot.z)
-    return None, p_bar, None, None
+    return None, p_bar, None, None, None
 
 
 solve_implicit_queue.defvjp(_fwd_queue, _bwd_queue)

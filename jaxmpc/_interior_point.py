@@ -200,6 +200,8 @@ _MU_FLOOR = 0.1
 _EXACT_MIN_STEP = 0.5
 # Initial slacks are at least this (units f_s for friction, ~m for reach).
 _SLACK_FLOOR = 1e-2
+# A warm-started row's slack and multiplier are at least this.
+_WARM_FLOOR = 1e-3
 # An exact-Hessian step cut this many times by the line search is replaced by the
 # Gauss–Newton one (when that one's accepted step is longer).
 _EXACT_MAX_BACKTRACK = 3
@@ -459,23 +461,36 @@ def advance(state: State, meas: Measures, z_new, s_new, lam_new, max_iter: int) 
     )
 
 
-def initial_state(z0, problem, lay) -> State:
-    """The starting iterate at ``z0``: central slacks and unit multipliers."""
+def initial_state(z0, problem, lay, lam0=None) -> State:
+    """The starting iterate at ``z0``: central slacks and unit multipliers, or a primal–dual warm start.
+
+    ``lam0`` (m,): multipliers of a previous solution (NaN where there is
+    none); those rows start at slack ``max(−g, _WARM_FLOOR)`` and multiplier
+    ``max(λ, _WARM_FLOOR)``.
+    """
     _, con_mask = masks(lay)
     g = constraints(z0, problem, lay)
     # Slacks at least _SLACK_FLOOR with unit multipliers: a central start that the
     # Mehrotra corrector leaves quickly.
     s0 = jnp.where(con_mask, jnp.maximum(-g, _SLACK_FLOOR), 1.0)
-    lam0 = jnp.where(con_mask, 1.0, 0.0)
+    lam_start = jnp.where(con_mask, 1.0, 0.0)
+    if lam0 is not None:
+        # Near the previous solution's complementarity rather than back at the centre:
+        # the barrier does not have to come down again (benchmarks/iterations.py).
+        known = con_mask & jnp.isfinite(lam0)
+        s0 = jnp.where(known, jnp.maximum(-g, _WARM_FLOOR), s0)
+        lam_start = jnp.where(known, jnp.maximum(jnp.where(known, lam0, 0.0), _WARM_FLOOR), lam_start)
+    lam0 = lam_start
     zero = jnp.zeros((), z0.dtype)
     return State(z=z0, s=s0, lam=lam0, k=jnp.zeros((), jnp.int32), done=jnp.asarray(False),
                   status=jnp.asarray(Status.MAX_ITERATIONS, jnp.int32), stationarity=zero, complementarity=zero,
                   start_gradient=zero)
 
 
-def run(z0, problem, lay, options: SolverOptions) -> State:
-    """Iterate from ``z0`` until every stopping test holds or ``max_iterations`` (bounded, masked loop)."""
-    state = initial_state(z0, problem, lay)
+def run(z0, problem, lay, options: SolverOptions, lam0=None) -> State:
+    """Iterate from ``z0`` (and ``lam0``: :func:`initial_state`) until every stopping test holds or
+    ``max_iterations`` (bounded, masked loop)."""
+    state = initial_state(z0, problem, lay, lam0)
     max_iter = options.max_iterations
     prox = proximal_weights(problem, lay)
     if options.unrolled:

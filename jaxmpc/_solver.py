@@ -43,10 +43,10 @@ def solve(problem: Problem, options: SolverOptions = SolverOptions(), init: Gues
         A :class:`Solution`.  A failed member reports its status; it never
         turns the batch into NaN.
     """
-    lay, z0 = _start(problem, options, init)
+    lay, z0, lam0 = _start(problem, options, init)
     if options.unrolled:
-        return _finish(run(z0, problem, lay, options), problem, lay, options)
-    return _finish(solve_implicit(options, z0, problem, lay), problem, lay, options)
+        return _finish(run(z0, problem, lay, options, lam0), problem, lay, options)
+    return _finish(solve_implicit(options, z0, problem, lay, lam0), problem, lay, options)
 
 
 def solve_batch(problem: Problem, options: SolverOptions = SolverOptions(), init: Guess | None = None, *,
@@ -73,19 +73,30 @@ def solve_batch(problem: Problem, options: SolverOptions = SolverOptions(), init
         raise ValueError(f"slots must be a positive integer, got {slots!r}")
     if options.unrolled or options.method != "interior_point":
         return jax.vmap(lambda p, i: solve(p, options, i))(problem, init)
-    lay, z0 = jax.vmap(lambda p, i: _start(p, options, i))(problem, init)
-    state = solve_implicit_queue(options, int(slots), z0, problem, lay, active)
+    lay, z0, lam0 = jax.vmap(lambda p, i: _start(p, options, i))(problem, init)
+    state = solve_implicit_queue(options, int(slots), z0, problem, lay, active, lam0)
     return jax.vmap(lambda st, p, ll: _finish(st, p, ll, options))(state, problem, lay)
 
 
 def _start(problem: Problem, options: SolverOptions, init: Guess | None):
-    """The layout and the starting free variables of one problem."""
+    """The layout, the starting free variables and the warm multipliers (``None`` without) of one problem."""
     T = problem.dt.shape[0]
     lay = layout(problem, options.max_slots or 4 * T, options.max_footholds or 4 * T)
     if init is None:
         init = Guess(problem.xd.at[0].set(problem.x0), problem.uref)
     z0 = encode(Guess(jnp.asarray(init.X), jnp.asarray(init.U)), problem, lay)
-    return jax.tree_util.tree_map(lax.stop_gradient, lay), lax.stop_gradient(z0)
+    lam0 = None
+    if init.friction_multiplier is not None or init.reach_multiplier is not None:
+        # The rows of slot s = (stage, foot): its four friction rows, then its reach row;
+        # the inverse of _finish's scatter.  NaN: no guess for the row.
+        nan = jnp.full((T, 4), jnp.nan, z0.dtype)
+        lam_f = nan[..., None] * jnp.ones(4, z0.dtype) if init.friction_multiplier is None else init.friction_multiplier
+        lam_r = nan if init.reach_multiplier is None else init.reach_multiplier
+        lam_f = jnp.asarray(lam_f, z0.dtype)[lay.slot_stage, lay.slot_foot]  # (S, 4)
+        lam_r = jnp.asarray(lam_r, z0.dtype)[lay.slot_stage, lay.slot_foot]  # (S,)
+        lam0 = lax.stop_gradient(jnp.concatenate([jnp.where(lay.slot_valid[:, None], lam_f, jnp.nan).reshape(-1),
+                                                  jnp.where(lay.slot_valid, lam_r, jnp.nan)]))
+    return jax.tree_util.tree_map(lax.stop_gradient, lay), lax.stop_gradient(z0), lam0
 
 
 def _finish(state, problem: Problem, lay, options: SolverOptions) -> Solution:
@@ -121,7 +132,7 @@ def idle_solution(problem: Problem, options: SolverOptions, init: Guess | None, 
     not the solver (the closed loop's other branch already traces it once).
     """
     T = problem.dt.shape[0]
-    _, z0 = jax.eval_shape(lambda: _start(problem, options, init))
+    _, z0, _ = jax.eval_shape(lambda: _start(problem, options, init))
     dtype = plan.X.dtype
     zero = jnp.zeros((), dtype)
     return Solution(X=plan.X, U=plan.U, objective=zero, iterations=jnp.zeros((), jnp.int32), violation=zero,
@@ -202,3 +213,16 @@ def _validate_guess(init: Guess | None, problem: Problem) -> None:
         if value.dtype.kind not in "fiu":
             raise ValueError(f"init.{name} must be real-valued, got dtype {value.dtype}")
         check_array(f"init.{name}", value, batch + shape)
+    for name, shape in (("friction_multiplier", (T, 4, 4)), ("reach_multiplier", (T, 4))):
+        value = getattr(init, name)
+        if value is None:
+            continue
+        value = np.asarray(value)
+        if value.shape != batch + shape:
+            raise ValueError(f"init.{name} must have shape {batch + shape} (the problem has {T} stages), "
+                             f"got {value.shape}")
+        if value.dtype.kind != "f":
+            raise ValueError(f"init.{name} must be floating point (NaN marks a row without a guess), "
+                             f"got dtype {value.dtype}")
+        if np.any(np.isinf(value)) or np.any(value < 0):
+            raise ValueError(f"init.{name} must be ≥ 0 or NaN (no guess for the row)")

@@ -111,10 +111,22 @@ class Guess(NamedTuple):
     Attributes:
         X: (T+1, 12) states (only used through the footholds ``p̂_i + r_ij``).
         U: (T, 24) inputs.
+        friction_multiplier: optional (T, 4, 4) multipliers of (24), as
+            :class:`Solution` gives them; with ``reach_multiplier`` a
+            primal–dual warm start.  NaN marks a row without a guess.
+        reach_multiplier: optional (T, 4) multipliers of (23), likewise.
+
+    Without multipliers the interior point starts its slacks and multipliers
+    central (slacks ≥ 0.01, multipliers 1), wherever ``X`` and ``U`` are; with
+    them, each row that has one starts at slack ``max(−g, 1e-3)`` and
+    multiplier ``max(λ, 1e-3)``, close to the complementarity of the solution
+    it came from.
     """
 
     X: jnp.ndarray
     U: jnp.ndarray
+    friction_multiplier: jnp.ndarray | None = None
+    reach_multiplier: jnp.ndarray | None = None
 
 
 class Solution(NamedTuple):

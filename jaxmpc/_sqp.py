@@ -196,9 +196,10 @@ def _step_length(der: Derivatives, grad_f, z, d, con_mask, problem: Problem, lay
     return alphas[first_acceptable(acceptable, alphas)]
 
 
-def run_sqp(z0, problem: Problem, lay: Layout, options: SolverOptions) -> State:
-    """SQP from ``z0`` until the stopping tests hold or ``max_iterations`` quadratic programs (bounded loop)."""
-    state = initial_state(z0, problem, lay)
+def run_sqp(z0, problem: Problem, lay: Layout, options: SolverOptions, lam0=None) -> State:
+    """SQP from ``z0`` (and ``lam0``, as the interior point's :func:`initial_state`) until the stopping tests
+    hold or ``max_iterations`` quadratic programs (bounded loop)."""
+    state = initial_state(z0, problem, lay, lam0)
     prox = proximal_weights(problem, lay)
 
     def body(st):

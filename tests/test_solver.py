@@ -353,6 +353,30 @@ def test_initial_guess_is_used(chunked, solve8):
         np.testing.assert_allclose(np.asarray(sol.U[3]), np.asarray(alone.U), atol=REF_U_ATOL)
 
 
+def test_warm_multipliers_restart_at_the_solution(solve8):
+    """A primal–dual warm start (``Guess`` with the solution's multipliers) resumes where the solve stopped.
+
+    Re-solving a problem from its own solution: with the multipliers the first iterate already passes
+    (or nearly passes) every test, and it converges in at most 2 iterations (measured: 1–2 on 16 trot
+    problems) to the same optimum; from X and U alone the slacks and multipliers restart central and
+    the barrier has to come down again.  Multipliers that are all NaN (no row has a guess) start
+    exactly as X and U alone."""
+    p = jaxmpc.scenario_problem("trot", 1.2, 0.3, phase_index=1, seed=4)
+    first = solve8(p)
+    assert int(first.status) == jaxmpc.Status.SUCCESS
+    warm = jax.jit(lambda p, i: jaxmpc.solve(p, T8, i))
+    primal = warm(p, jaxmpc.Guess(first.X, first.U))
+    dual = warm(p, jaxmpc.Guess(first.X, first.U, first.friction_multiplier, first.reach_multiplier))
+    none = warm(p, jaxmpc.Guess(first.X, first.U, jnp.full_like(first.friction_multiplier, jnp.nan),
+                                jnp.full_like(first.reach_multiplier, jnp.nan)))
+    for sol in (primal, dual, none):
+        assert int(sol.status) == jaxmpc.Status.SUCCESS
+        np.testing.assert_allclose(float(sol.objective), float(first.objective), rtol=1e-9)
+    assert int(dual.iterations) <= 2 < int(primal.iterations)
+    assert int(none.iterations) == int(primal.iterations)
+    np.testing.assert_array_equal(np.asarray(none.z), np.asarray(primal.z))
+
+
 def test_bad_initial_guess_is_rejected():
     """solve_problem refuses a non-finite or mis-shaped ``init`` before compiling anything."""
     p = jaxmpc.scenario_problem("trot", 1.0, seed=1)
@@ -364,6 +388,10 @@ def test_bad_initial_guess_is_rejected():
         ("init.X", good._replace(X=good.X.at[0, 0].set(jnp.inf))),
         ("init.U", good._replace(U=good.U[:, :12])),
         ("init must be", (good.X, good.U)),  # a plain tuple, not a Guess
+        ("init.friction_multiplier", good._replace(friction_multiplier=jnp.ones((T, 4, 3)))),
+        ("init.friction_multiplier", good._replace(friction_multiplier=-jnp.ones((T, 4, 4)))),
+        ("init.reach_multiplier", good._replace(reach_multiplier=jnp.full((T, 4), jnp.inf))),
+        ("init.reach_multiplier", good._replace(reach_multiplier=jnp.ones((T, 4), jnp.int32))),
     ]
     for match, init in cases:
         with pytest.raises(ValueError, match=match):
