@@ -124,7 +124,7 @@ def _indefinite_iterations(P, options):
     from jaxmpc._layout import masks
 
     def one(p):
-        lay, z0 = _solver._start(p, options, None)
+        lay, z0, _ = _solver._start(p, options, None)
         prox = ip.proximal_weights(p, lay)
         var_mask, _ = masks(lay)
 

@@ -89,9 +89,9 @@ def _start(problem: Problem, options: SolverOptions, init: Guess | None):
     if init.friction_multiplier is not None or init.reach_multiplier is not None:
         # The rows of slot s = (stage, foot): its four friction rows, then its reach row;
         # the inverse of _finish's scatter.  NaN: no guess for the row.
-        nan = jnp.full((T, 4), jnp.nan, z0.dtype)
-        lam_f = nan[..., None] * jnp.ones(4, z0.dtype) if init.friction_multiplier is None else init.friction_multiplier
-        lam_r = nan if init.reach_multiplier is None else init.reach_multiplier
+        lam_f, lam_r = init.friction_multiplier, init.reach_multiplier
+        lam_f = jnp.full((T, 4, 4), jnp.nan, z0.dtype) if lam_f is None else lam_f
+        lam_r = jnp.full((T, 4), jnp.nan, z0.dtype) if lam_r is None else lam_r
         lam_f = jnp.asarray(lam_f, z0.dtype)[lay.slot_stage, lay.slot_foot]  # (S, 4)
         lam_r = jnp.asarray(lam_r, z0.dtype)[lay.slot_stage, lay.slot_foot]  # (S,)
         lam0 = lax.stop_gradient(jnp.concatenate([jnp.where(lay.slot_valid[:, None], lam_f, jnp.nan).reshape(-1),
