@@ -159,14 +159,15 @@ def warm_worker() -> dict:
     starts = {"cold": None, "primal": jaxmpc.Guess(prev.X, prev.U),
               "primal-dual": jaxmpc.Guess(prev.X, prev.U, prev.friction_multiplier, prev.reach_multiplier)}
     out = {"first": float(np.mean(np.asarray(prev.iterations)))}
-    cold = None
+    cold = cold_ok = None
     for label, init in starts.items():
         sol = jaxmpc.solve_problem(Q, init=init, chunk=1)
         it = np.asarray(sol.iterations)
         ok = np.asarray(sol.status) == 0
         obj = np.asarray(sol.objective)
-        cold = obj if cold is None else cold
-        both = ok & np.isfinite(cold)
+        if cold is None:
+            cold, cold_ok = obj, ok
+        both = ok & cold_ok  # objectives compared where both solves converged
         gap = np.abs(obj[both] - cold[both]) / np.abs(cold[both])
         out[label] = {"mean": float(it.mean()), "max": int(it.max()), "success": int(ok.sum()), "n": int(it.size),
                       "gap": float(gap.max()), "apart": int(np.sum(gap > 1e-6))}
@@ -228,7 +229,7 @@ def main(argv=None) -> int:
               "average), then a similar problem each (same gait, phase and command; measured state moved by up "
               "to 5 mm, 0.02 rad, 0.05 m/s, 0.05 rad/s):", "",
               "| start of the second solve | iterations mean | max | SUCCESS | largest objective gap to the cold "
-              "solve (relative) | problems more than 1e-6 apart (another local minimum) |",
+              "solve where both converged (relative) | problems more than 1e-6 apart there |",
               "| --- | --- | --- | --- | --- | --- |"]
     labels = {"cold": "cold, case-D seed", "primal": "the first solution's `X`, `U` (`Guess(X, U)`: slacks and "
               "multipliers restart central)", "primal-dual": "… and its multipliers (`Guess(X, U, "

@@ -480,9 +480,8 @@ def initial_state(z0, problem, lay, lam0=None) -> State:
         known = con_mask & jnp.isfinite(lam0)
         s0 = jnp.where(known, jnp.maximum(-g, _WARM_FLOOR), s0)
         lam_start = jnp.where(known, jnp.maximum(jnp.where(known, lam0, 0.0), _WARM_FLOOR), lam_start)
-    lam0 = lam_start
     zero = jnp.zeros((), z0.dtype)
-    return State(z=z0, s=s0, lam=lam0, k=jnp.zeros((), jnp.int32), done=jnp.asarray(False),
+    return State(z=z0, s=s0, lam=lam_start, k=jnp.zeros((), jnp.int32), done=jnp.asarray(False),
                   status=jnp.asarray(Status.MAX_ITERATIONS, jnp.int32), stationarity=zero, complementarity=zero,
                   start_gradient=zero)
 
