@@ -39,6 +39,7 @@ COLD = 64
 VARIANTS = (
     ("interior point, case-D seed (the default)", dict(seed="D"), dict()),
     ("interior point, warm (shifted plan)", dict(seed="warm"), dict()),
+    ("interior point, warm with multipliers (seed warm_dual)", dict(seed="warm_dual"), dict()),
     ("SQP to convergence, warm", dict(seed="warm"), dict(method="sqp")),
     ("SQP, 2 iterations, warm", dict(seed="warm", on_failure="iterate"), dict(method="sqp", max_iterations=2)),
     ("SQP, real-time iteration (1), warm", dict(seed="warm", on_failure="iterate"),

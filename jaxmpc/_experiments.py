@@ -317,21 +317,24 @@ def batch_programs() -> int:
 def replay_problems(scenario: Scenario, log: PhaseRecord, config: LoopConfig):
     """Rebuild every logged problem and its seed exactly as the loop did."""
     table = scenario.gait
-    T = config.n_stages
 
-    def one(measured, footholds, phase, t, yaw_d, prev_X, prev_U, prev_phase, has_prev):
+    def one(measured, footholds, phase, t, yaw_d, prev, prev_phase, has_prev):
         problem, hz = build_phase_problem(measured, footholds, table, phase, t, yaw_d, scenario, config)
         prev_hz = horizon(table, prev_phase, n_phases=config.n_phases, divisions=config.divisions)
-        shifted = shift_plan(Guess(prev_X, prev_U), stages_in_first_phase(prev_hz))
+        shifted = shift_plan(prev, stages_in_first_phase(prev_hz))
         return problem, initial_guess(problem, hz, config, shifted, has_prev)
 
+    def previous(a, fill):  # the plan of the phase before; before the first phase the loop's empty plan
+        return None if a is None else jnp.concatenate([jnp.full_like(a[:1], fill), a[:-1]])
+
     n = log.time.shape[0]
-    prev_X = jnp.concatenate([jnp.zeros((1, T + 1, 12), log.plan_X.dtype), log.plan_X[:-1]])
-    prev_U = jnp.concatenate([jnp.zeros((1, T, 24), log.plan_U.dtype), log.plan_U[:-1]])
+    prev = Guess(X=previous(log.plan_X, 0.0), U=previous(log.plan_U, 0.0),
+                 friction_multiplier=previous(log.plan_friction_multiplier, jnp.nan),
+                 reach_multiplier=previous(log.plan_reach_multiplier, jnp.nan))
     prev_phase = jnp.concatenate([log.phase[:1], log.phase[:-1]])
     has_prev = jnp.arange(n) > 0
-    return jax.vmap(one)(log.measured, log.footholds, log.phase, log.time, log.yaw_desired, prev_X, prev_U,
-                         prev_phase, has_prev)
+    return jax.vmap(one)(log.measured, log.footholds, log.phase, log.time, log.yaw_desired, prev, prev_phase,
+                         has_prev)
 
 
 _replay_jit = jax.jit(replay_problems, static_argnames=("config",))
@@ -352,6 +355,9 @@ def time_solves(scenario: Scenario, rollout: Rollout, config: LoopConfig, *, rep
     log = rollout.log
     if log is None or log.plan_X is None:
         raise ValueError("time_solves needs a rollout simulated with log='full' and log_plans=True")
+    if config.seed == "warm_dual" and log.plan_friction_multiplier is None:
+        raise ValueError("time_solves with seed='warm_dual' needs the plans' multipliers in the log: simulate "
+                         "the rollout with the same config (seed='warm_dual', log_plans=True)")
     problems, guesses = _replay_jit(scenario, log, config=config)
     running = np.flatnonzero(np.asarray(log.running))
     items = [(jax.tree_util.tree_map(lambda x: x[i], problems), jax.tree_util.tree_map(lambda x: x[i], guesses))

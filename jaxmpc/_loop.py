@@ -99,11 +99,13 @@ def stages_in_first_phase(hz):
 
 
 def shift_plan(plan: Guess, n0) -> Guess:
-    """Move a plan's stages forward by ``n0`` (the stages of the phase just run)."""
+    """Move a plan's stages (and its multipliers, if it has them) forward by ``n0``, the stages of the phase just run."""
     T = plan.U.shape[0]
     src = jnp.clip(jnp.arange(T) + n0, 0, T - 1)
     src_x = jnp.clip(jnp.arange(T + 1) + n0, 0, T)
-    return Guess(X=plan.X[src_x], U=plan.U[src])
+    stage = lambda a: None if a is None else a[src]  # noqa: E731
+    return Guess(X=plan.X[src_x], U=plan.U[src], friction_multiplier=stage(plan.friction_multiplier),
+                 reach_multiplier=stage(plan.reach_multiplier))
 
 
 def reference_plan(problem: Problem) -> Guess:
@@ -123,10 +125,18 @@ def initial_guess(problem: Problem, hz, config: LoopConfig, shifted: Guess, has_
         return ref
     # warm: stages of the horizon's first N-1 phases come from the previous
     # plan (one phase later in it); the newly entering phase and the first
-    # solve use case D.
+    # solve use case D.  The stages kept are the same gait phases as in the
+    # previous horizon, so their stance feet, and with them the rows of (23)–(24)
+    # whose multipliers "warm_dual" carries over, are the same too; the other
+    # rows get NaN (no guess: the interior point starts them central).
     keep = has_prev & (hz.horizon_phase >= 0) & (hz.horizon_phase < config.n_phases - 1)
     keep_x = jnp.concatenate([keep, jnp.zeros(1, bool)])
-    return Guess(X=jnp.where(keep_x[:, None], shifted.X, ref.X), U=jnp.where(keep[:, None], shifted.U, ref.U))
+    X = jnp.where(keep_x[:, None], shifted.X, ref.X)
+    U = jnp.where(keep[:, None], shifted.U, ref.U)
+    if seed == "warm":
+        return Guess(X=X, U=U)
+    return Guess(X=X, U=U, friction_multiplier=jnp.where(keep[:, None, None], shifted.friction_multiplier, jnp.nan),
+                 reach_multiplier=jnp.where(keep[:, None], shifted.reach_multiplier, jnp.nan))
 
 
 def build_phase_problem(measured, footholds, table, phase, t, yaw_d, scenario: Scenario, config: LoopConfig):
@@ -186,6 +196,9 @@ def _phase_plan(sol: Solution, problem: Problem, config: LoopConfig) -> PhaseSol
     use = ~failed if config.on_failure == "reference" else finite
     ref = reference_plan(problem)
     plan = Guess(X=jnp.where(use, sol.X, ref.X), U=jnp.where(use, sol.U, ref.U))
+    if config.seed == "warm_dual":  # the multipliers seed the next solve; after a fallback it has none
+        plan = plan._replace(friction_multiplier=jnp.where(use, sol.friction_multiplier, jnp.nan),
+                             reach_multiplier=jnp.where(use, sol.reach_multiplier, jnp.nan))
     return PhaseSolve(solution=sol, plan=plan, failed=failed)
 
 
@@ -406,6 +419,8 @@ def _after_solve(carry: _Carry, scenario: Scenario, config: LoopConfig, pre: _Pr
         failed=failed & running, division_time=outs.t_end, states=outs.state, forces=outs.force,
         desired_velocity=outs.v_d, speed_error=outs.speed_err, reach_events=outs.reach,
         fallen=outs.fallen,
+        plan_friction_multiplier=plan.friction_multiplier if config.log_plans else None,
+        plan_reach_multiplier=plan.reach_multiplier if config.log_plans else None,
     )
     return carry_out, record
 
@@ -461,6 +476,15 @@ def _outputs(record, config: LoopConfig):
     return log, saved
 
 
+def _empty_plan(T, dtype, config: LoopConfig) -> Guess:
+    """The carry's plan before the first solve (unused: ``has_prev`` is False), shaped as the loop's plans."""
+    plan = Guess(X=jnp.zeros((T + 1, 12), dtype), U=jnp.zeros((T, 24), dtype))
+    if config.seed == "warm_dual":
+        plan = plan._replace(friction_multiplier=jnp.full((T, 4, 4), jnp.nan, dtype),
+                             reach_multiplier=jnp.full((T, 4), jnp.nan, dtype))
+    return plan
+
+
 def _initial_carry(scenario: Scenario, config: LoopConfig) -> _Carry:
     state = _initial_truth(scenario)
     dtype = state.p.dtype
@@ -473,7 +497,7 @@ def _initial_carry(scenario: Scenario, config: LoopConfig) -> _Carry:
         phase=jnp.zeros((), jnp.int32),
         yaw_prev=yaw0,
         yaw_d=yaw0,
-        shifted=Guess(X=jnp.zeros((T + 1, 12), dtype), U=jnp.zeros((T, 24), dtype)),
+        shifted=_empty_plan(T, dtype, config),
         has_prev=jnp.zeros((), bool),
         pushed=jnp.zeros(jnp.shape(scenario.pushes.times), bool),
         stats=_initial_stats(dtype),

@@ -30,9 +30,11 @@ Array = jax.Array
 
 #: Seeds of the solve at every phase: Table III cases (inputs seeded with
 #: zero/zero, f_ref/zero, f_ref/r_ref with R = 0, f_ref/r_ref with the
-#: scenario's R) or ``"warm"``: the previous plan shifted by one phase (case D
-#: for the first solve and for the newly entering phase).
-SEEDS = ("A", "B", "C", "D", "warm")
+#: scenario's R), ``"warm"``: the previous plan shifted by one phase (case D
+#: for the first solve and for the newly entering phase), or ``"warm_dual"``:
+#: the same with the previous solution's multipliers of (23)–(24) (a
+#: primal–dual warm start).
+SEEDS = ("A", "B", "C", "D", "warm", "warm_dual")
 LOGS = ("full", "summary")
 FAILURE_MODES = ("reference", "iterate")
 # Push and end-of-run times closer than this to a phase start count as at it.
@@ -69,7 +71,8 @@ class LoopConfig:
         log: ``"full"`` (a :class:`PhaseRecord` per phase, stacked) or
             ``"summary"`` (only :class:`RolloutStats`, the final state and
             ``save_fn``'s output: nothing of size ``n`` is kept).
-        log_plans: with ``log="full"``, also keep every applied plan (X, U).
+        log_plans: with ``log="full"``, also keep every applied plan (X, U;
+            with ``seed="warm_dual"`` its multipliers too).
         save_fn: optional ``fn(record: PhaseRecord) -> pytree`` evaluated at
             every phase; its outputs are stacked into ``Rollout.saved``
             (diffrax's ``SaveAt(fn=…)``).  Must be hashable (a module-level
@@ -226,6 +229,10 @@ class PhaseRecord(NamedTuple):
         speed_error: (K,) ``‖v_xy‖ − ‖v_d,xy‖`` at the division ends, m/s.
         reach_events: (K,) int32 stance feet cut off by reach.
         fallen: (K,) bool, fallen by the division end.
+    Per phase, with ``seed="warm_dual"`` and ``log_plans`` (None otherwise):
+        plan_friction_multiplier: (T, 4, 4) the plan's multipliers of (24)
+            (NaN after a failed solve: the next seed has none).
+        plan_reach_multiplier: (T, 4) the plan's multipliers of (23).
     """
 
     time: Array
@@ -250,6 +257,8 @@ class PhaseRecord(NamedTuple):
     speed_error: Array
     reach_events: Array
     fallen: Array
+    plan_friction_multiplier: Array | None = None
+    plan_reach_multiplier: Array | None = None
 
 
 class RolloutStats(NamedTuple):

@@ -24,6 +24,9 @@ Tolerances:
         plans equal to 2e-13 N); iteration counts are therefore compared
         only loosely, and the plans after such a solve still agree to
         ~3e-9 N (relative 1e-11).
+    WARM_PLAN_TOL, WARM_STATE_TOL: warm-started loops against the case-D
+        loop on the steady trot (plans, N and m; final positions, m); the
+        measurements are in test_primal_dual_warm_start_runs_the_same_loop.
     GRAD_RTOL: implicit-VJP gradient of the closed loop vs central
         differences (step ∛eps·max(1, |x|)).  Measured relative errors:
         3.5e-9 on Q[6] and 5.1e-6 on R[5] (the R[5] difference is the finite
@@ -39,13 +42,15 @@ import numpy as np
 import pytest
 
 from helpers import central_difference, tree_allclose
-from jaxmpc._experiments import closed_loop_jit, resolve_config, simulate, simulate_batch, summary
+from jaxmpc._experiments import _replay_jit, closed_loop_jit, prepare, resolve_config, simulate, simulate_batch, \
+    summary
 from jaxmpc._loop import closed_loop, initial_guess, interp, reference_plan, shift_plan, stages_in_first_phase
 from jaxmpc._scenario import LoopConfig, Rollout, make_pushes, ramp_commands, stack_scenarios, standing_start
 from jaxmpc._gaits import gait_table, horizon
 from jaxmpc._problem import build_problem
 from jaxmpc._params import Params, Weights
 from jaxmpc._simulator import TruthState
+from jaxmpc._solver import solve
 from jaxmpc._solver_types import Guess
 
 SPEED_TOL = 0.003
@@ -54,6 +59,8 @@ MIDPOINT_SPEED_TOL = 0.0006
 PUSH_SPEED_TOL = 0.05
 YAW_TOL = 0.1  # rad: a turning trot lags its desired yaw by a few degrees (measured: ~0.02)
 BATCH_TOL = 1e-9
+WARM_PLAN_TOL = 1e-4  # N, m; see test_primal_dual_warm_start_runs_the_same_loop
+WARM_STATE_TOL = 2e-9  # m
 GRAD_RTOL = 1.5e-5
 
 PAPER_PUSH = (-23.1, 8.25, 0.0)  # N s, Sec. IV-C
@@ -343,25 +350,60 @@ def test_seeds_and_warm_start():
     p0 = build_problem(x0, feet, "trot", 0, (1.0, 0.0, 0.0))
     p1 = build_problem(x0, feet, "trot", 1, (1.0, 0.0, 0.0))
     rng = np.random.default_rng(0)
-    plan = Guess(X=jnp.asarray(rng.normal(size=(9, 12))), U=jnp.asarray(rng.normal(size=(8, 24))))
+    plan = Guess(X=jnp.asarray(rng.normal(size=(9, 12))), U=jnp.asarray(rng.normal(size=(8, 24))),
+                 friction_multiplier=jnp.asarray(rng.uniform(size=(8, 4, 4))),
+                 reach_multiplier=jnp.asarray(rng.uniform(size=(8, 4))))
 
     @jax.jit  # one small compile instead of hundreds of eager dispatches
     def seeds(p0, p1, plan):
         hz0, hz1 = (horizon(table, k, n_phases=2, divisions=4) for k in (0, 1))
         shifted = shift_plan(plan, stages_in_first_phase(hz0))
         warm = initial_guess(p1, hz1, LoopConfig(seed="warm"), shifted, jnp.asarray(True))
-        first = initial_guess(p1, hz1, LoopConfig(seed="warm"), shifted, jnp.asarray(False))
+        dual = initial_guess(p1, hz1, LoopConfig(seed="warm_dual"), shifted, jnp.asarray(True))
+        first = initial_guess(p1, hz1, LoopConfig(seed="warm_dual"), shifted, jnp.asarray(False))
         a, b = (initial_guess(p0, hz0, LoopConfig(seed=c), shifted, jnp.asarray(True)) for c in ("A", "B"))
-        return warm, first, a, b, reference_plan(p0)
+        return warm, dual, first, a, b, reference_plan(p0)
 
-    warm, first, a, b, ref = seeds(p0, p1, plan)
+    warm, dual, first, a, b, ref = seeds(p0, p1, plan)
     # The first phase of the new horizon is the second of the old; the new last phase is seeded as case D.
     assert np.array_equal(warm.U[:4], plan.U[4:]) and np.array_equal(warm.X[:4], plan.X[4:8])
     assert np.array_equal(warm.U[4:], p1.uref[4:]) and np.array_equal(warm.X[4:], p1.xd[4:])
-    assert np.array_equal(first.U, p1.uref)  # no previous plan: case D
+    assert warm.friction_multiplier is None and warm.reach_multiplier is None  # "warm": the plan only
+    # "warm_dual": the same plan, and the multipliers of the stages it keeps; none (NaN) for the new phase.
+    assert np.array_equal(dual.U, warm.U) and np.array_equal(dual.X, warm.X)
+    assert np.array_equal(dual.friction_multiplier[:4], plan.friction_multiplier[4:])
+    assert np.array_equal(dual.reach_multiplier[:4], plan.reach_multiplier[4:])
+    assert np.all(np.isnan(dual.friction_multiplier[4:])) and np.all(np.isnan(dual.reach_multiplier[4:]))
+    assert np.array_equal(first.U, p1.uref)  # no previous plan: case D, no multipliers
+    assert np.all(np.isnan(first.friction_multiplier)) and np.all(np.isnan(first.reach_multiplier))
     u = lambda g: np.asarray(g.U).reshape(8, 4, 2, 3)  # noqa: E731
     assert np.all(u(a) == 0.0)
     assert np.all(u(b)[:, :, 0] == 0.0) and np.array_equal(u(b)[:, :, 1], u(ref)[:, :, 1])
+
+
+def test_primal_dual_warm_start_runs_the_same_loop(trot):
+    """``seed="warm_dual"`` changes where each solve starts, not what it converges to; the log replays it."""
+    scenario, config = _scenario(1.0), dataclasses.replace(CONFIG, seed="warm_dual")
+    dual = simulate(scenario, config)
+    log = dual.log
+    assert int(dual.stats.failures) == 0 and not bool(dual.stats.fallen)
+    # On the steady trot every solve converges to the tolerance (1e-6) from either start to the
+    # same optimum, so the applied plans, and with them the whole rollout, agree with the case-D
+    # loop's to about that: starts differ in where the stopping test catches the iterates.
+    # Measured against case D: plans 1.8e-7 ("warm_dual") and 2.2e-5 ("warm"); final positions
+    # 1.4e-12 and 4.7e-10 m.  The bounds are 5x the larger.  (Right after a hard push they need
+    # not agree: the problem is not convex and another start can find another local optimum.)
+    np.testing.assert_allclose(log.plan_U, trot.log.plan_U, rtol=0, atol=WARM_PLAN_TOL)
+    np.testing.assert_allclose(dual.final.p, trot.final.p, rtol=0, atol=WARM_STATE_TOL)
+    # The plans' multipliers are logged; the first phase has none before it, the others are seeded with them.
+    assert log.plan_friction_multiplier.shape == (12, 8, 4, 4) and log.plan_reach_multiplier.shape == (12, 8, 4)
+    assert np.all(np.isfinite(log.plan_friction_multiplier)) and np.all(np.asarray(log.plan_friction_multiplier) >= 0)
+    # The replay that time_solves times rebuilds each seed as the loop did: the same solves, iteration for iteration.
+    scenario, config = prepare(scenario, config, batched=False)
+    problems, guesses = _replay_jit(scenario, log, config=config)
+    again = jax.jit(lambda P, G: jax.lax.map(lambda a: solve(a[0], config.solver, a[1]), (P, G)))(problems, guesses)
+    assert np.array_equal(np.asarray(again.iterations), np.asarray(log.iterations))
+    np.testing.assert_allclose(again.U, log.plan_U, rtol=0, atol=1e-12)
 
 
 def test_command_schedule_interpolation():
