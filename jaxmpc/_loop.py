@@ -99,7 +99,7 @@ def stages_in_first_phase(hz):
 
 
 def shift_plan(plan: Guess, n0) -> Guess:
-    """Move a plan's stages (and its multipliers, if it has them) forward by ``n0``, the stages of the phase just run."""
+    """Move a plan's stages (and its multipliers, if it has any) forward by ``n0``: the phase just run."""
     T = plan.U.shape[0]
     src = jnp.clip(jnp.arange(T) + n0, 0, T - 1)
     src_x = jnp.clip(jnp.arange(T + 1) + n0, 0, T)
