@@ -484,6 +484,11 @@ def validate_scenario(scenario: Scenario, batch: tuple[int, ...]) -> None:
         _check(f"scenario.{which}.inertia", prm.inertia, (3,), batch, positive=True)
         _check(f"scenario.{which}.gravity", prm.gravity, (3,), batch)
         _check(f"scenario.{which}.arm_lag", prm.arm_lag, (), batch, nonneg=True)
+        # The same bounds as Params' own check (jaxmpc._params), member by member.
+        if not is_traced(prm.gravity) and np.any(np.linalg.norm(np.asarray(prm.gravity, np.float64), axis=-1) == 0):
+            raise ValueError(f"scenario.{which}.gravity must be non-zero")
+        if not is_traced(prm.arm_lag) and np.any(np.asarray(prm.arm_lag, np.float64) > 1.0):
+            raise ValueError(f"scenario.{which}.arm_lag must be in [0, 1]")
     for name, shape in (("Q", (12,)), ("R", (24,)), ("QT", (12,))):
         if getattr(s.weights, name) is not None:
             _check(f"scenario.weights.{name}", getattr(s.weights, name), shape, batch, nonneg=True)

@@ -433,6 +433,10 @@ def test_command_schedule_interpolation():
         (lambda: simulate(standing_start("trot", 1.0, pushes=make_pushes([-1.0], [[1.0, 0, 0]])), CONFIG),
          "pushes.times"),
         (lambda: simulate(standing_start("trot", 1.0)._replace(gait="canter"), CONFIG), "unknown gait"),
+        (lambda: simulate(standing_start("trot", 1.0)._replace(
+            truth=dataclasses.replace(Params(), gravity=np.zeros(3))), CONFIG), "truth.gravity"),
+        (lambda: simulate(standing_start("trot", 1.0)._replace(model=dataclasses.replace(Params(), arm_lag=2.0)),
+                          CONFIG), "model.arm_lag"),
         (lambda: simulate_batch(standing_start("trot", 1.0), CONFIG), "batch"),
         (lambda: simulate(standing_start("trot", 1.0), CONFIG, timing="sometimes"), "timing"),
         (lambda: simulate_batch(stack_scenarios([standing_start("trot", 1.0)]), CONFIG, devices="all"), "devices"),
