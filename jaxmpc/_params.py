@@ -12,14 +12,13 @@ mismatch sweeps) and gradients flow into the weights (tuning).
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import numpy as np
 
 from jaxmpc._validation import check_array, check_type, is_traced
 
-__all__ = ["Params", "Weights", "hip_offsets", "validate_params", "validate_weights"]
+__all__ = ["Params", "Weights", "check_params", "hip_offsets", "validate_params", "validate_weights"]
 
 
 def _vec(*values: float) -> np.ndarray:
@@ -126,17 +125,23 @@ def validate_params(params: Params) -> Params:
     check_type("params", params, Params, "jaxmpc.Params")
     if is_traced(params):
         return params
-    for name in ("mass", "body_width", "body_length", "lmax", "lmax_mpc", "mu", "z0",
-                 "fall_height", "fall_angle"):
-        check_array(f"params.{name}", getattr(params, name), (), positive=True)
-    check_array("params.inertia", params.inertia, (3,), positive=True)
-    g = check_array("params.gravity", params.gravity, (3,))
-    if math.isclose(float(np.linalg.norm(g)), 0.0):
-        raise ValueError("params.gravity must be non-zero")
-    arm_lag = float(check_array("params.arm_lag", params.arm_lag, ()))
-    if not 0.0 <= arm_lag <= 1.0:
-        raise ValueError(f"params.arm_lag must be in [0, 1], got {params.arm_lag!r}")
+    check_params("params", params, ())
     return params
+
+
+def check_params(name: str, params: Params, batch: tuple[int, ...]) -> None:
+    """The bounds of every field of ``params`` with leading axes ``batch``, member by member (``name``
+    prefixes the field in the message).  A traced field has only its shape checked."""
+    for field in ("mass", "body_width", "body_length", "lmax", "lmax_mpc", "mu", "z0", "fall_height",
+                  "fall_angle"):
+        check_array(f"{name}.{field}", getattr(params, field), batch, positive=True)
+    check_array(f"{name}.inertia", params.inertia, batch + (3,), positive=True)
+    g = check_array(f"{name}.gravity", params.gravity, batch + (3,))
+    if not is_traced(g) and np.any(np.linalg.norm(g, axis=-1) == 0.0):
+        raise ValueError(f"{name}.gravity must be non-zero")
+    arm_lag = check_array(f"{name}.arm_lag", params.arm_lag, batch)
+    if not is_traced(arm_lag) and not np.all((arm_lag >= 0.0) & (arm_lag <= 1.0)):
+        raise ValueError(f"{name}.arm_lag must be in [0, 1], got {params.arm_lag!r}")
 
 
 def validate_weights(weights: Weights) -> Weights:

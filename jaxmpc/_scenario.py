@@ -17,7 +17,7 @@ import jax
 import numpy as np
 
 from jaxmpc._gaits import MAX_PHASES, Gait, GaitTable, gait_table, get_gait
-from jaxmpc._params import Params, Weights, hip_offsets
+from jaxmpc._params import Params, Weights, check_params, hip_offsets
 from jaxmpc._simulator import ANGULAR_RATES, TruthState, truth_state
 from jaxmpc._solver_types import SolverOptions
 from jaxmpc._validation import check_array, check_choice, check_type, is_traced
@@ -477,18 +477,7 @@ def validate_scenario(scenario: Scenario, batch: tuple[int, ...]) -> None:
     _check("scenario.pushes.impulse", s.pushes.impulse, p + (3,), batch)
     _check("scenario.pushes.angular", s.pushes.angular, p + (3,), batch)
     for which in ("truth", "model"):
-        prm = getattr(s, which)
-        for name in ("mass", "body_width", "body_length", "lmax", "lmax_mpc", "mu", "z0", "fall_height",
-                     "fall_angle"):
-            _check(f"scenario.{which}.{name}", getattr(prm, name), (), batch, positive=True)
-        _check(f"scenario.{which}.inertia", prm.inertia, (3,), batch, positive=True)
-        _check(f"scenario.{which}.gravity", prm.gravity, (3,), batch)
-        _check(f"scenario.{which}.arm_lag", prm.arm_lag, (), batch, nonneg=True)
-        # The same bounds as Params' own check (jaxmpc._params), member by member.
-        if not is_traced(prm.gravity) and np.any(np.linalg.norm(np.asarray(prm.gravity, np.float64), axis=-1) == 0):
-            raise ValueError(f"scenario.{which}.gravity must be non-zero")
-        if not is_traced(prm.arm_lag) and np.any(np.asarray(prm.arm_lag, np.float64) > 1.0):
-            raise ValueError(f"scenario.{which}.arm_lag must be in [0, 1]")
+        check_params(f"scenario.{which}", getattr(s, which), batch)
     for name, shape in (("Q", (12,)), ("R", (24,)), ("QT", (12,))):
         if getattr(s.weights, name) is not None:
             _check(f"scenario.weights.{name}", getattr(s.weights, name), shape, batch, nonneg=True)
