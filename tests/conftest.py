@@ -20,6 +20,21 @@ import pytest  # noqa: E402
 REFERENCE_DIR = pathlib.Path(__file__).resolve().parent / "data" / "reference"
 
 
+_MAX_WORKERS = 4
+
+
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto`` (pyproject's addopts): one worker process per usable core, at most four.
+
+    The suite's time is mostly XLA compiling, which a process does on about one
+    core; past four workers a laptop's memory (each worker holds its module's
+    compiled programs, a few GB) matters more than its cores.
+    """
+    del config
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(cores, _MAX_WORKERS))
+
+
 @pytest.fixture(scope="session")
 def reference():
     """Load a reference problem (independent implementation of SPEC) by stem."""
