@@ -111,8 +111,26 @@ def _add_solve(sub) -> None:
                                      "solve did not converge", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("file", help="problem .npz")
     p.add_argument("--out", default=None, help="write the problem with its solution (sol_* keys) here")
-    p.add_argument("--max-iterations", type=int, default=50, help="interior-point iterations at most")
+    p.add_argument("--max-iterations", type=int, default=50,
+                   help="iterations at most (interior point: Newton steps; sqp: quadratic programs)")
+    _add_method(p)
     p.add_argument("--verbose", action="store_true", help="print every iteration")
+
+
+def _add_method(p) -> None:
+    from jaxmpc._solver_types import METHODS
+
+    p.add_argument("--method", default=METHODS[0], metavar="{" + ",".join(METHODS) + "}",
+                   help="solver: the interior point on the nonlinear problem, or SQP with each quadratic program "
+                        "solved by the same interior point (docs/solver.md)")
+
+
+def _flag_method(value: str) -> str:
+    from jaxmpc._solver_types import METHODS
+
+    if value not in METHODS:
+        raise ValueError(f"--method must be one of {', '.join(METHODS)}, got {value!r}")
+    return value
 
 
 def _cmd_solve(args) -> int:
@@ -127,11 +145,12 @@ def _cmd_solve(args) -> int:
     from jaxmpc._solver_types import SolverOptions, Status
 
     _flag_int("--max-iterations", args.max_iterations, 1, 10_000)
+    _flag_method(args.method)
     out = None if args.out is None else _npz_destination("--out", args.out)
     f = load_problem(args.file)
     slots, holds = required_sizes(f.problem)
     options = SolverOptions(max_iterations=args.max_iterations, max_slots=slots, max_footholds=holds,
-                            verbose=args.verbose)
+                            verbose=args.verbose, method=args.method)
     fn = solve_jit  # shared with jaxmpc.solve_problem: one compilation per layout
     t0 = time.perf_counter()
     sol = jax.block_until_ready(fn(f.problem, options=options))
@@ -146,7 +165,7 @@ def _cmd_solve(args) -> int:
     if f.solution is not None and "obj" in f.solution:
         ref = float(f.solution["obj"])
         print(f"file's sol_obj   {ref:.10g}  (relative difference {abs(float(sol.objective) - ref) / abs(ref):.2e})")
-    print(f"iterations       {int(sol.iterations)}")
+    print(f"iterations       {int(sol.iterations)}  ({args.method})")
     print(f"status           {status.name}: {status.message}")
     print(f"max violation    {float(sol.violation):.3e}  (SI units)")
     print(f"stationarity     {float(sol.stationarity):.3e}")
@@ -184,6 +203,7 @@ def _add_run(sub) -> None:
     p.add_argument("--no-gif", action="store_true", help="skip the animation")
     p.add_argument("--time-solves", action="store_true",
                    help="afterwards time every solve again, alone, for solve_ms in the summary (a second pass)")
+    _add_method(p)
 
 
 # What `jaxmpc run` writes into its folder: a new run first removes them (no stale GIF beside a new summary).
@@ -271,11 +291,13 @@ def _cmd_run(args) -> int:
     from jaxmpc._files import atomic_write
     from jaxmpc._scenario import LoopConfig, make_pushes, standing_start
     from jaxmpc._gaits import get_gait
+    from jaxmpc._solver_types import SolverOptions
     from jaxmpc._plots import animate_rollout, plot_footfalls, plot_states
 
     gait = get_gait(args.gait)
     _flag_number("--speed", args.speed, -5.0, 5.0)
     _flag_number("--yaw-rate", args.yaw_rate, -3.0, 3.0)
+    _flag_method(args.method)
     if not math.isfinite(args.duration) or args.duration <= 0:
         raise ValueError(f"--duration must be a finite number > 0, got {args.duration}")
     _check_log_size(gait, args.duration)
@@ -296,9 +318,10 @@ def _cmd_run(args) -> int:
                               pushes=make_pushes([t for t, _ in pushes], [j for _, j in pushes]) if pushes else None)
     scenario = scenario._replace(model=dataclasses.replace(scenario.model, arm_lag=LEVER_ARMS[args.lever_arm]))
     config = LoopConfig(n_phases=gait.n_phases, divisions=4, duration=args.duration,
-                        angular_rate=args.angular_rate, log_plans=args.time_solves)  # plans: for the timing pass only
+                        angular_rate=args.angular_rate, log_plans=args.time_solves,  # plans: for the timing pass only
+                        solver=SolverOptions(method=args.method))
     print(f"jaxmpc run: {gait.name} at {args.speed} m/s, yaw rate {args.yaw_rate} rad/s, {args.duration} s, "
-          f"{args.lever_arm} lever arm, ω measured as {args.angular_rate} rates", flush=True)
+          f"{args.lever_arm} lever arm, ω measured as {args.angular_rate} rates, {args.method} solver", flush=True)
     with _stage("compiling and simulating (compiled programs are cached for the next run)", bar=True):
         rollout = simulate(scenario, config, progress=sys.stderr.isatty())
     if args.time_solves:
@@ -306,6 +329,7 @@ def _cmd_run(args) -> int:
             rollout = rollout._replace(solve_seconds=time_solves(scenario, rollout, config))
     s = json_ready(summary(rollout))
     s["pushes"] = _applied_pushes(rollout, pushes)
+    s["method"] = args.method
     for p in s["pushes"]:
         if p["applied_at"] is None:
             print(f"jaxmpc run: warning: the push at {p['time']} s came after the last phase start and was not "

@@ -274,7 +274,7 @@ def tune(config: TuneConfig, out: str | os.PathLike | None = None, *, resume: bo
         if out is not None:
             _save_checkpoint(out, step, params, opt_state, history)
         if bar is not None:
-            bar.n = min(k, config.steps)
+            bar.n = step  # updates taken so far (the last row is an evaluation only)
             bar.set_postfix_str(f"train {loss:.4g}" + (f", validation {v_loss:.4g} ({v_surv:.0%} up)"
                                                        if evaluate else ""))
             bar.refresh()

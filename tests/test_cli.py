@@ -50,8 +50,19 @@ def test_a_second_run_loads_its_programs(tmp_path, capsys, monkeypatch):
     assert (first / "summary.json").read_text() == (second / "summary.json").read_text()
 
 
+def test_run_with_the_sqp_solver(tmp_path, capsys):
+    """``--method sqp`` runs the loop with SQP (one more compiled loop); the summary says which solver ran."""
+    out = tmp_path / "sqp"
+    assert main(["run", "--gait", "trot", "--speed", "0.5", "--duration", "1", "--out", str(out), "--no-gif",
+                 "--method", "sqp"]) == 0
+    assert "sqp solver" in capsys.readouterr().out
+    s = _strict_json((out / "summary.json").read_text())
+    assert s["method"] == "sqp" and s["fallen"] is False and s["solves"] > 0 and s["failures"] == 0
+
+
 @pytest.mark.parametrize("argv, match", [
     (["run", "--gait", "gallumph"], "unknown gait"),
+    (["run", "--method", "newton"], "--method"),
     (["run", "--duration", "-1"], "duration"),
     (["run", "--push", "1.0:1,2"], "--push"),
     (["reproduce", "--only", "fig12", "--no-progress"], "unknown experiments"),
@@ -224,7 +235,7 @@ def test_help_version_and_float32_anywhere(capsys):
     with pytest.raises(SystemExit):
         main(["solve", "--help"])
     text = capsys.readouterr().out
-    assert "interior-point iterations at most (default: 50)" in text
+    assert "quadratic programs) (default: 50)" in text and "--method {interior_point,sqp}" in text
     with pytest.raises(SystemExit):
         main(["run", "--help"])
     text = capsys.readouterr().out

@@ -132,13 +132,15 @@ def test_console_script(tmp_path):
     assert jaxmpc.load_problem(out).problem.dt.shape == (12,)
 
 
-def test_cli_solve_reference(tmp_path, capsys):
+@pytest.mark.parametrize("method", ["interior_point", "sqp"])
+def test_cli_solve_reference(method, tmp_path, capsys):
+    """``jaxmpc solve`` with either method reaches the file's IPOPT optimum."""
     from conftest import REFERENCE_DIR
 
     out = tmp_path / "sol.npz"
-    assert main(["solve", str(REFERENCE_DIR / "trot_v0.5_N2_K4.npz"), "--out", str(out)]) == 0
+    assert main(["solve", str(REFERENCE_DIR / "trot_v0.5_N2_K4.npz"), "--out", str(out), "--method", method]) == 0
     text = capsys.readouterr().out
-    assert "SUCCESS" in text and "relative difference" in text
+    assert "SUCCESS" in text and "relative difference" in text and f"({method})" in text
     f = jaxmpc.load_problem(out)
     np.testing.assert_allclose(float(f.solution["obj"]), 17.838173489409222, rtol=1e-6)
     assert f.solution["X"].shape == (9, 12) and int(f.solution["status"]) == 0
