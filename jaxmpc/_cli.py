@@ -15,28 +15,15 @@ import math
 import os
 import sys
 
+from jaxmpc._cli_flags import choices, flag_choice, flag_int, flag_number
 from jaxmpc._params import LEVER_ARMS
+from jaxmpc._simulator import ANGULAR_RATES
 
 
 def _gait_help() -> str:
     from jaxmpc._gaits import GAITS
 
     return "gait name: " + ", ".join(GAITS)
-
-
-def _flag_number(flag: str, value: float, low: float, high: float) -> float:
-    """A finite number in [low, high], or a ``ValueError`` naming the flag."""
-    if not math.isfinite(value):
-        raise ValueError(f"{flag} must be a finite number, got {value}")
-    if not low <= value <= high:
-        raise ValueError(f"{flag} must be in [{low:g}, {high:g}], got {value:g}")
-    return value
-
-
-def _flag_int(flag: str, value: int | None, low: int, high: int) -> int | None:
-    if value is not None and not low <= value <= high:
-        raise ValueError(f"{flag} must be an integer in [{low}, {high}], got {value}")
-    return value
 
 
 def _npz_destination(flag: str, path: str) -> str:
@@ -81,12 +68,12 @@ def _cmd_problem(args) -> int:
     from jaxmpc._scenarios import scenario_problem
 
     gait = get_gait(args.gait)
-    _flag_number("--speed", args.speed, -5.0, 5.0)
-    _flag_number("--yaw-rate", args.yaw_rate, -3.0, 3.0)
-    _flag_int("--phase", args.phase, 0, gait.n_phases - 1)
-    _flag_int("--seed", args.seed, 0, 2**32 - 1)
-    _flag_int("--horizon", args.horizon, 1, 8)
-    _flag_int("--divisions", args.divisions, 1, 64)
+    flag_number("--speed", args.speed, -5.0, 5.0)
+    flag_number("--yaw-rate", args.yaw_rate, -3.0, 3.0)
+    flag_int("--phase", args.phase, 0, gait.n_phases - 1)
+    flag_int("--seed", args.seed, 0, 2**32 - 1)
+    flag_int("--horizon", args.horizon, 1, 8)
+    flag_int("--divisions", args.divisions, 1, 64)
     out = _npz_destination("--out", args.out)
     params = Params()
     n_phases = gait.n_phases if args.horizon is None else args.horizon
@@ -120,17 +107,9 @@ def _add_solve(sub) -> None:
 def _add_method(p) -> None:
     from jaxmpc._solver_types import METHODS
 
-    p.add_argument("--method", default=METHODS[0], metavar="{" + ",".join(METHODS) + "}",
+    p.add_argument("--method", default=METHODS[0], metavar=choices(METHODS),
                    help="solver: the interior point on the nonlinear problem, or SQP with each quadratic program "
                         "solved by the same interior point (docs/solver.md)")
-
-
-def _flag_method(value: str) -> str:
-    from jaxmpc._solver_types import METHODS
-
-    if value not in METHODS:
-        raise ValueError(f"--method must be one of {', '.join(METHODS)}, got {value!r}")
-    return value
 
 
 def _cmd_solve(args) -> int:
@@ -142,10 +121,10 @@ def _cmd_solve(args) -> int:
     from jaxmpc._exchange import load_problem, save_problem
     from jaxmpc._layout import required_sizes
     from jaxmpc._solver import solve_jit
-    from jaxmpc._solver_types import SolverOptions, Status
+    from jaxmpc._solver_types import METHODS, SolverOptions, Status
 
-    _flag_int("--max-iterations", args.max_iterations, 1, 10_000)
-    _flag_method(args.method)
+    flag_int("--max-iterations", args.max_iterations, 1, 10_000)
+    flag_choice("--method", args.method, METHODS)
     out = None if args.out is None else _npz_destination("--out", args.out)
     f = load_problem(args.file)
     slots, holds = required_sizes(f.problem)
@@ -192,9 +171,9 @@ def _add_run(sub) -> None:
     p.add_argument("--duration", type=float, default=5.0, help="simulated time, s")
     p.add_argument("--push", action="append", default=[], metavar="T:JX,JY,JZ",
                    help="impulse (N s) at the first phase start at or after time T (s); repeatable")
-    p.add_argument("--lever-arm", choices=tuple(LEVER_ARMS), default="paper",
+    p.add_argument("--lever-arm", default="paper", metavar=choices(LEVER_ARMS),
                    help="lever arms of the MPC model: eq. (9) as printed, or the midpoint arm of SPEC §3")
-    p.add_argument("--angular-rate", choices=("euler", "body"), default="euler",
+    p.add_argument("--angular-rate", default="euler", metavar=choices(ANGULAR_RATES),
                    help="what the MPC's ω is measured as: Euler-angle rates (Θ̇ = ω, eqs. 7-8) or the body rate")
     p.add_argument("--weights", default=None, metavar="FILE",
                    help="cost weights file (.toml or .npz with Q (12), R (24); e.g. a tuning's weights.toml); "
@@ -291,13 +270,15 @@ def _cmd_run(args) -> int:
     from jaxmpc._files import atomic_write
     from jaxmpc._scenario import LoopConfig, make_pushes, standing_start
     from jaxmpc._gaits import get_gait
-    from jaxmpc._solver_types import SolverOptions
+    from jaxmpc._solver_types import METHODS, SolverOptions
     from jaxmpc._plots import animate_rollout, plot_footfalls, plot_states
 
     gait = get_gait(args.gait)
-    _flag_number("--speed", args.speed, -5.0, 5.0)
-    _flag_number("--yaw-rate", args.yaw_rate, -3.0, 3.0)
-    _flag_method(args.method)
+    flag_number("--speed", args.speed, -5.0, 5.0)
+    flag_number("--yaw-rate", args.yaw_rate, -3.0, 3.0)
+    flag_choice("--method", args.method, METHODS)
+    flag_choice("--lever-arm", args.lever_arm, tuple(LEVER_ARMS))
+    flag_choice("--angular-rate", args.angular_rate, ANGULAR_RATES)
     if not math.isfinite(args.duration) or args.duration <= 0:
         raise ValueError(f"--duration must be a finite number > 0, got {args.duration}")
     _check_log_size(gait, args.duration)

@@ -62,7 +62,6 @@ def test_run_with_the_sqp_solver(tmp_path, capsys):
 
 @pytest.mark.parametrize("argv, match", [
     (["run", "--gait", "gallumph"], "unknown gait"),
-    (["run", "--method", "newton"], "--method"),
     (["run", "--duration", "-1"], "duration"),
     (["run", "--push", "1.0:1,2"], "--push"),
     (["reproduce", "--only", "fig12", "--no-progress"], "unknown experiments"),
@@ -106,6 +105,10 @@ def test_run_owns_its_folder_and_writes_strict_json(tmp_path, capsys):
     (["run", "--duration", "1", "--push", "9:1,0,0"], "--push at 9.0 s: must be in [0, --duration 1.0)"),
     (["run", "--push", "nan:1,0,0"], "--push nan:1.0,0.0,0.0: time and impulse must be finite"),
     (["run", "--weights", "missing.toml"], "--weights"),
+    (["run", "--method", "newton"], "--method must be one of interior_point, sqp, got 'newton'"),
+    (["run", "--lever-arm", "long"], "--lever-arm must be one of paper, midpoint, got 'long'"),
+    (["run", "--angular-rate", "world"], "--angular-rate must be one of euler, body, got 'world'"),
+    (["solve", "any.npz", "--method", "newton"], "--method must be one of interior_point, sqp"),
     (["tune", "--resume", "somewhere", "--out", "elsewhere"], "--resume DIR continues DIR: not with --out"),
     (["problem", "--gait", "trot", "--horizon", "0"], "--horizon must be an integer in [1, 8]"),
     (["problem", "--gait", "trot", "--seed", "-3"], "--seed must be an integer in [0,"),
