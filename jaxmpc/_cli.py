@@ -15,9 +15,10 @@ import math
 import os
 import sys
 
-from jaxmpc._cli_flags import choices, flag_choice, flag_int, flag_number
+from jaxmpc._cli_flags import choices, flag_int, flag_number
 from jaxmpc._params import LEVER_ARMS
 from jaxmpc._simulator import ANGULAR_RATES
+from jaxmpc._validation import check_choice
 
 
 def _gait_help() -> str:
@@ -124,7 +125,7 @@ def _cmd_solve(args) -> int:
     from jaxmpc._solver_types import METHODS, SolverOptions, Status
 
     flag_int("--max-iterations", args.max_iterations, 1, 10_000)
-    flag_choice("--method", args.method, METHODS)
+    check_choice("--method", args.method, METHODS)
     out = None if args.out is None else _npz_destination("--out", args.out)
     f = load_problem(args.file)
     slots, holds = required_sizes(f.problem)
@@ -276,9 +277,9 @@ def _cmd_run(args) -> int:
     gait = get_gait(args.gait)
     flag_number("--speed", args.speed, -5.0, 5.0)
     flag_number("--yaw-rate", args.yaw_rate, -3.0, 3.0)
-    flag_choice("--method", args.method, METHODS)
-    flag_choice("--lever-arm", args.lever_arm, tuple(LEVER_ARMS))
-    flag_choice("--angular-rate", args.angular_rate, ANGULAR_RATES)
+    check_choice("--method", args.method, METHODS)
+    check_choice("--lever-arm", args.lever_arm, LEVER_ARMS)
+    check_choice("--angular-rate", args.angular_rate, ANGULAR_RATES)
     if not math.isfinite(args.duration) or args.duration <= 0:
         raise ValueError(f"--duration must be a finite number > 0, got {args.duration}")
     _check_log_size(gait, args.duration)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["choices", "flag_choice", "flag_int", "flag_number"]
+__all__ = ["choices", "flag_int", "flag_number"]
 
 
 def flag_number(flag: str, value: float, low: float, high: float) -> float:
@@ -23,13 +23,7 @@ def flag_int(flag: str, value: int | None, low: int, high: int) -> int | None:
     return value
 
 
-def flag_choice(flag: str, value: str, allowed) -> str:
-    """One of ``allowed``, or a ``ValueError`` naming the flag (argparse's ``choices`` would print the usage
-    line as well)."""
-    if value not in allowed:
-        raise ValueError(f"{flag} must be one of {', '.join(allowed)}, got {value!r}")
-    return value
-
-
 def choices(allowed) -> str:
+    """The ``metavar`` of a flag with a fixed set of values.  The value itself is checked in the command
+    (``_validation.check_choice``): argparse's ``choices`` would print the usage line beside the error."""
     return "{" + ",".join(allowed) + "}"
