@@ -18,7 +18,7 @@ compile); two workers at a time.
 2. The same problems with one setting changed: the public tolerances, and the
    interior point's internal constants (``jaxmpc._interior_point``'s
    module-level settings, patched in the worker before tracing; a study, not
-   an interface): initial slack floor, Gauss–Newton damping, the two tests
+   an interface): cold-start multipliers, initial slack floor, Gauss–Newton damping, the two tests
    that replace an exact direction by the Gauss–Newton one, and the exact
    Hessian removed altogether (Gauss–Newton every iteration).
 3. Warm starts: 100 trot problems, each solved once, then a similar problem
@@ -57,6 +57,12 @@ VARIANTS = {
                  {"tol_violation": 1e-4, "tol_stationarity": 1e-4, "tol_complementarity": 1e-4}, {}),
     "tol 1e-8": ("the three tolerances 1e-8", {"tol_violation": 1e-8, "tol_stationarity": 1e-8,
                                                "tol_complementarity": 1e-8}, {}),
+    "unit multipliers": ("cold-start multipliers 1 (default: 100 on friction rows, 300 on reach rows)", {},
+                         {"_FRICTION_MULTIPLIER": 1.0, "_REACH_MULTIPLIER": 1.0}),
+    "multipliers ×0.1": ("cold-start multipliers 10 and 30", {}, {"_FRICTION_MULTIPLIER": 10.0,
+                                                                   "_REACH_MULTIPLIER": 30.0}),
+    "multipliers ×10": ("cold-start multipliers 1,000 and 3,000", {}, {"_FRICTION_MULTIPLIER": 1000.0,
+                                                                       "_REACH_MULTIPLIER": 3000.0}),
     "slack floor 0.1": ("initial slacks ≥ 0.1 (default 0.01)", {}, {"_SLACK_FLOOR": 0.1}),
     "slack floor 1e-3": ("initial slacks ≥ 0.001", {}, {"_SLACK_FLOOR": 1e-3}),
     "damping 0.1": ("Gauss–Newton damping δ = 0.1 (default 1)", {}, {"_GN_DAMPING": 0.1}),
@@ -232,7 +238,7 @@ def main(argv=None) -> int:
               "solve where both converged (relative) | problems more than 1e-6 apart there |",
               "| --- | --- | --- | --- | --- | --- |"]
     labels = {"cold": "cold, case-D seed", "primal": "the first solution's `X`, `U` (`Guess(X, U)`: slacks and "
-              "multipliers restart central)", "primal-dual": "… and its multipliers (`Guess(X, U, "
+              "multipliers restart as a cold start's)", "primal-dual": "… and its multipliers (`Guess(X, U, "
               "friction_multiplier, reach_multiplier)`: slacks max(−g, 1e-3), multipliers max(λ, 1e-3))"}
     for key, label in labels.items():
         r = w[key]

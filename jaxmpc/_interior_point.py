@@ -200,6 +200,14 @@ _MU_FLOOR = 0.1
 _EXACT_MIN_STEP = 0.5
 # Initial slacks are at least this (units f_s for friction, ~m for reach).
 _SLACK_FLOOR = 1e-2
+# Cold-start multipliers of the friction (24) and reach (23) rows, in the scaled rows' units.
+# Active multipliers at solutions are of this order or larger (the cost is ~1e3–1e4 and its
+# gradient ~1e5 in these units), not of order one: from λ = 1 the first iterations spend
+# themselves raising λ, and λ/s stays too small for the barrier block to outweigh the
+# indefinite dynamics curvature, so the damped Gauss–Newton direction is taken more often
+# (benchmarks/iterations.py, "unit multipliers" against "default").
+_FRICTION_MULTIPLIER = 100.0
+_REACH_MULTIPLIER = 300.0
 # A warm-started row's slack and multiplier are at least this.
 _WARM_FLOOR = 1e-3
 # An exact-Hessian step cut this many times by the line search is replaced by the
@@ -461,19 +469,22 @@ def advance(state: State, meas: Measures, z_new, s_new, lam_new, max_iter: int) 
     )
 
 
-def initial_state(z0, problem, lay, lam0=None) -> State:
-    """The starting iterate at ``z0``: central slacks and unit multipliers, or a primal–dual warm start.
+def initial_state(z0, problem, lay, lam0=None, cold=None) -> State:
+    """The starting iterate at ``z0``: slacks ``max(−g, _SLACK_FLOOR)`` and multipliers of the size of a
+    solution's (``_FRICTION_MULTIPLIER``, ``_REACH_MULTIPLIER``), or a primal–dual warm start.
 
     ``lam0`` (m,): multipliers of a previous solution (NaN where there is
     none); those rows start at slack ``max(−g, _WARM_FLOOR)`` and multiplier
-    ``max(λ, _WARM_FLOOR)``.
+    ``max(λ, _WARM_FLOOR)``.  ``cold``: ``(friction, reach)`` multipliers of
+    the other rows instead of ``_FRICTION_MULTIPLIER``, ``_REACH_MULTIPLIER``.
     """
     _, con_mask = masks(lay)
     g = constraints(z0, problem, lay)
-    # Slacks at least _SLACK_FLOOR with unit multipliers: a central start that the
-    # Mehrotra corrector leaves quickly.
+    # Slacks at least _SLACK_FLOOR; rows 0 … 4S−1 are friction, the last S reach (constraints()).
     s0 = jnp.where(con_mask, jnp.maximum(-g, _SLACK_FLOOR), 1.0)
-    lam_start = jnp.where(con_mask, 1.0, 0.0)
+    S = con_mask.shape[0] // 5
+    fric, reach = (_FRICTION_MULTIPLIER, _REACH_MULTIPLIER) if cold is None else cold
+    lam_start = jnp.where(con_mask, jnp.where(jnp.arange(5 * S) < 4 * S, fric, reach), 0.0).astype(g.dtype)
     if lam0 is not None:
         # Near the previous solution's complementarity rather than back at the centre:
         # the barrier does not have to come down again (benchmarks/iterations.py).

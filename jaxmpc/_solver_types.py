@@ -117,7 +117,9 @@ class Guess(NamedTuple):
         reach_multiplier: optional (T, 4) multipliers of (23), likewise.
 
     Without multipliers the interior point starts its slacks and multipliers
-    central (slacks ≥ 0.01, multipliers 1), wherever ``X`` and ``U`` are; with
+    as a cold start does (slacks ≥ 0.01, multipliers 100 on friction rows and
+    300 on reach rows, of the order of a solution's), wherever ``X`` and ``U``
+    are; with
     them, each row that has one starts at slack ``max(−g, 1e-3)`` and
     multiplier ``max(λ, 1e-3)``, close to the complementarity of the solution
     it came from.

@@ -58,6 +58,11 @@ _QP_ACCURACY = 0.1
 _QP_WARM_FLOOR = 1e-3
 # The barrier target never goes below this fraction of the program's complementarity tolerance.
 _MU_FLOOR = 0.1
+# Cold-start multipliers of every row (the interior point starts larger ones): the first
+# program's Hessian is the Lagrangian's at them, and the reach rows' curvature is weighted
+# by λ, so multipliers of a solution's size on rows that turn out inactive would bend the
+# first step (from a primal solution, one program would no longer stay there).
+_COLD_MULTIPLIER = 1.0
 
 
 class QuadraticProgram(NamedTuple):
@@ -199,7 +204,7 @@ def _step_length(der: Derivatives, grad_f, z, d, con_mask, problem: Problem, lay
 def run_sqp(z0, problem: Problem, lay: Layout, options: SolverOptions, lam0=None) -> State:
     """SQP from ``z0`` (and ``lam0``, as the interior point's :func:`initial_state`) until the stopping tests
     hold or ``max_iterations`` quadratic programs (bounded loop)."""
-    state = initial_state(z0, problem, lay, lam0)
+    state = initial_state(z0, problem, lay, lam0, cold=(_COLD_MULTIPLIER, _COLD_MULTIPLIER))
     prox = proximal_weights(problem, lay)
 
     def body(st):
