@@ -39,7 +39,7 @@ from jaxmpc._problem import Problem
 from jaxmpc._rollout import constraints, cost_and_constraints
 from jaxmpc._solver_types import SolverOptions, Status
 
-__all__ = ["Direction", "Measures", "NewtonMatrices", "State", "advance", "barrier", "first_acceptable",
+__all__ = ["Direction", "Measures", "NewtonMatrices", "State", "advance", "barrier", "by_row_kind", "first_acceptable",
            "initial_state", "measures", "newton_matrices", "padding_diagonal", "predictor_corrector",
            "proximal_weights", "row_units", "run", "step"]
 
@@ -266,9 +266,14 @@ def first_acceptable(acceptable, alphas, usable=True):
     return jnp.maximum(k, 0)
 
 
+def by_row_kind(friction, reach, slots: int, dtype):
+    """(5·slots,) ``friction`` on the 4·slots friction rows (24), then ``reach`` on the slots reach rows (23)."""
+    return jnp.concatenate([jnp.full(4 * slots, friction, dtype), jnp.full(slots, reach, dtype)])
+
+
 def row_units(fs, slots: int):
     """(5·slots,) factor from the scaled constraint rows to SI units: friction rows are in units of f_s."""
-    return jnp.concatenate([jnp.full(4 * slots, fs), jnp.ones(slots, fs.dtype)])
+    return by_row_kind(fs, 1.0, slots, fs.dtype)
 
 
 def _exact_is_good(exact_ok, d_exact: Direction, k_exact):
@@ -480,11 +485,9 @@ def initial_state(z0, problem, lay, lam0=None, cold=None) -> State:
     """
     _, con_mask = masks(lay)
     g = constraints(z0, problem, lay)
-    # Slacks at least _SLACK_FLOOR; rows 0 … 4S−1 are friction, the last S reach (constraints()).
     s0 = jnp.where(con_mask, jnp.maximum(-g, _SLACK_FLOOR), 1.0)
-    S = con_mask.shape[0] // 5
     fric, reach = (_FRICTION_MULTIPLIER, _REACH_MULTIPLIER) if cold is None else cold
-    lam_start = jnp.where(con_mask, jnp.where(jnp.arange(5 * S) < 4 * S, fric, reach), 0.0).astype(g.dtype)
+    lam_start = jnp.where(con_mask, by_row_kind(fric, reach, con_mask.shape[0] // 5, g.dtype), 0.0)
     if lam0 is not None:
         # Near the previous solution's complementarity rather than back at the centre:
         # the barrier does not have to come down again (benchmarks/iterations.py).
