@@ -218,27 +218,31 @@ def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, sta
         "another (`lax.map`, chunk 1: the default of `simulate_batch` on the CPU, each solve stopping at its own "
         "iteration count) or all vmapped (chunk = batch: every solve runs as long as the slowest).", "",
         "| batch | rollouts in lock step | robot-s/s | wall s median (min–max) | repeats | first call s (compile + run) | "
-        "solver share | fallen | failed solves | iterations mean (max) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "compile s (first call − median) | solver share | fallen | failed solves | iterations mean (max) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in results:
         share = f"{100 * r['solver_share']:.0f} %" if "solver_share" in r else "not measured"
         mode = "1 (lax.map)" if r.get("chunk") == 1 else ("all (vmap)" if r.get("chunk") is None else str(r["chunk"]))
         lines.append(f"| {r['batch']} | {mode} | {r['robot_s_per_s']:.1f} | {r['median_s']:.3f} ({r['min_s']:.3f}–"
-                     f"{r['max_s']:.3f}) | {r['repeats']} | {r['first_call_s']:.1f} | {share} | {r['fallen']} | "
+                     f"{r['max_s']:.3f}) | {r['repeats']} | {r['first_call_s']:.1f} | "
+                     f"{max(r['first_call_s'] - r['median_s'], 0.0):.1f} | {share} | {r['fallen']} | "
                      f"{r['failures']} | {r['iterations_mean']:.2f} ({r['max_iterations']}) |")
     if two is not None:
         lines.append(f"| {two['batch']} | {two['processes']} processes pinned to one core each, lax.map in each | "
-                     f"{two['robot_s_per_s']:.1f} | {two['median_s']:.3f} (mean) | {two['repeats']} | | | "
+                     f"{two['robot_s_per_s']:.1f} | {two['median_s']:.3f} (mean) | {two['repeats']} | | | | "
                      f"{two['fallen']} | | |")
     best = max(results + ([two] if two else []), key=lambda r: r["robot_s_per_s"])
     one = next(r for r in results if r["batch"] == 1)
     where = f"batch {best['batch']}" + (f" on {best['processes']} processes" if "processes" in best else "")
+    slowest = max(results, key=lambda r: r["first_call_s"] - r["median_s"])
     lines += ["", f"Best: {best['robot_s_per_s']:.1f} robot-s/s at {where} "
               f"({best['robot_s_per_s'] / TARGET:.2f}× the target). Solver share: the same batch run once more with the "
               "solver capped at 0 iterations (one evaluation per solve; the RK4 truth model, problem building and the "
               "scan unchanged); the difference in wall time, scaled by (iterations + 1) / iterations, over the loop's "
-              f"wall time. Not measured above batch {SHARE_MAX_BATCH}.", ""]
+              f"wall time. Not measured above batch {SHARE_MAX_BATCH}. Longest compile: "
+              f"{max(slowest['first_call_s'] - slowest['median_s'], 0.0):.1f} s (batch {slowest['batch']}, "
+              f"{'lax.map' if slowest.get('chunk') == 1 else 'vmap'}).", ""]
     if ipopt is not None:
         jx_conv = ipopt.get("jaxmpc_converged")
         lines += ["## Peer in the same loop: IPOPT", "",

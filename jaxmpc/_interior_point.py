@@ -335,7 +335,7 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
 
     ``branch_free``: the same iterate computed with the same work whatever the
     data (for batches in lock step, :mod:`jaxmpc._compaction`): both Newton
-    matrices factorised as one pair, both directions as one pair, every
+    matrices factorised as one pair (one LAPACK call), both directions as one pair, every
     line-search candidate of both evaluated together, and the choice between
     them made by selection.  Otherwise real branches skip what is not needed
     (one problem at a time).
@@ -400,9 +400,11 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
 
     if branch_free and not options.unrolled:
         mats = newton_matrices(der, s, lam, var_mask, prox)
-        pair = jax.vmap(_linalg.cholesky)(jnp.stack([mats.exact(), mats.gauss_newton()]))
+        # One LAPACK call for the pair, and solves that depend on it and on each other: the
+        # one-batched-call-in-flight rule under which LAPACK does not deadlock (jaxmpc._linalg).
+        pair = _linalg.stacked_factor(jnp.stack([mats.exact(), mats.gauss_newton()]))
         exact_ok = jnp.all(jnp.isfinite(pair.L[0]))
-        dirs = jax.vmap(lambda f: direction(f, _linalg.cho_solve))(pair)
+        dirs = jax.vmap(lambda f: direction(f, _linalg.stacked_solve))(pair)
         ks = jax.vmap(ladder)(dirs)
         first = lambda t: jax.tree_util.tree_map(lambda a: a[0], t)  # noqa: E731
         second = lambda t: jax.tree_util.tree_map(lambda a: a[1], t)  # noqa: E731

@@ -10,6 +10,16 @@ operations only, which batches as ordinary XLA code.  Either way a matrix
 that is not positive definite shows up as NaN in the factor (the caller
 checks), never as an error.
 
+The deadlock needs two batched LAPACK calls in flight at once (both compute
+threads inside the batched kernel, each waiting for sub-tasks queued on the
+other): the exact and Gauss–Newton factorisations of the branched iteration,
+whose two ``lax.cond`` branches vmap runs side by side.  One batched call
+at a time does not hang (a single Cholesky per iteration ran on the same
+jax).  So :func:`stacked_factor` and :func:`stacked_solve` keep LAPACK under
+vmap for a caller that stacks what it factorises into one call and whose
+solves depend on that call and on each other (the branch-free iteration: its
+pair of matrices is one ``(2, n, n)`` stack).
+
 Blocked algorithm: left-looking with a static block size; each diagonal block
 is factorised column by column and its inverse kept, the panel below it is a
 matmul with that inverse, and the solves reuse the stored inverses.
@@ -23,7 +33,7 @@ import jax
 import jax.numpy as jnp
 from jax.custom_batching import custom_vmap
 
-__all__ = ["CholeskyFactor", "cholesky", "cho_solve", "factor", "solve"]
+__all__ = ["CholeskyFactor", "cholesky", "cho_solve", "factor", "solve", "stacked_factor", "stacked_solve"]
 
 _BLOCK = 8
 
@@ -105,6 +115,36 @@ def _lapack_factor(M, block: int = _BLOCK) -> CholeskyFactor:
     L = jnp.linalg.cholesky(M)
     # Same layout as the blocked factor; the LAPACK solve ignores the inverses.
     return CholeskyFactor(L=L, inv_diag=jnp.zeros((nb, block, block), M.dtype))
+
+
+def _lapack_batches_safely() -> bool:
+    """Whether a lone batched LAPACK call cannot meet another one: this process has one CPU device.
+
+    With several (``--xla_force_host_platform_device_count``) every device runs its
+    share at once, and batched LAPACK deadlocked there even one call per iteration.
+    """
+    return jax.default_backend() != "cpu" or jax.local_device_count() == 1
+
+
+def stacked_factor(M) -> CholeskyFactor:
+    """Cholesky of (..., n, n) SPD matrices in one LAPACK call, also under vmap (NaN where not positive definite).
+
+    Safe in a vmapped loop when it is the one batched LAPACK call in flight: the
+    caller stacks everything it factorises into this call (module docstring).
+    With several CPU devices in the process it falls back to :func:`cholesky`.
+    """
+    if _lapack_batches_safely():
+        return CholeskyFactor(L=jnp.linalg.cholesky(M), inv_diag=jnp.zeros(M.shape[:-2] + (0,), M.dtype))
+    lead, n = M.shape[:-2], M.shape[-1]
+    fac = jax.vmap(cholesky)(M.reshape((-1, n, n)))
+    return jax.tree_util.tree_map(lambda a: a.reshape(lead + a.shape[1:]), fac)
+
+
+def stacked_solve(fac: CholeskyFactor, rhs):
+    """Solve ``M x = rhs`` (n,) with a factor of :func:`stacked_factor` (the same rule)."""
+    if fac.inv_diag.shape[-1] == 0:
+        return jax.scipy.linalg.cho_solve((fac.L, True), rhs)
+    return cho_solve(fac, rhs)
 
 
 @custom_vmap

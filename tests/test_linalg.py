@@ -4,8 +4,9 @@ Checked directly (the solver tests only see it through whole solves): the
 blocked factor and solve against LAPACK on random SPD matrices, sizes that are
 and are not a multiple of the block; :func:`factor`/:func:`solve` under vmap
 (blocked path) against the single call (LAPACK path), including a factor made
-outside the batch; and NaN, not an error, for a matrix that is not positive
-definite.
+outside the batch; the branch-free iteration's stacked pair (one LAPACK call,
+or the blocked fallback) under vmap; and NaN, not an error, for a matrix that
+is not positive definite.
 
 Tolerances:
     FACTOR_RTOL: the test matrices are A Aᵀ + n·I (condition number ≤ ~5), so
@@ -110,3 +111,30 @@ def test_not_positive_definite_gives_nan_not_an_error(blocked):
     assert np.any(np.isnan(L[1]))
     assert np.all(np.isfinite(L[0])) and np.array_equal(L[0], L[2])
     _close(L[0], np.linalg.cholesky(M), FACTOR_RTOL)
+
+
+@pytest.mark.parametrize("lapack", [True, False], ids=["one LAPACK call", "several CPU devices: blocked"])
+def test_stacked_factor_and_solve_under_vmap(lapack, monkeypatch):
+    """The branch-free iteration's pair: a (2, n, n) stack per member, vmapped over members, one factor
+    call; the second member of each pair not positive definite, so NaN there only."""
+    monkeypatch.setattr(_linalg, "_lapack_batches_safely", lambda: lapack)
+    n, batch = 13, 3
+    Ms, bs = zip(*(_spd(n, 200 + k) for k in range(batch)))
+    w, V = np.linalg.eigh(Ms[0])
+    bad = (V * np.where(np.arange(n) == 0, -1.0, w)) @ V.T
+    pairs = jnp.asarray(np.stack([np.stack([M, M if k else bad]) for k, M in enumerate(Ms)]))  # (batch, 2, n, n)
+
+    def member(pair, b):
+        fac = _linalg.stacked_factor(pair)
+        return fac, jax.vmap(lambda f: _linalg.stacked_solve(f, b))(fac)
+
+    facs, xs = jax.jit(jax.vmap(member))(pairs, jnp.asarray(np.stack(bs)))
+    assert (facs.inv_diag.shape[-1] == 0) == lapack
+    assert np.any(np.isnan(np.asarray(facs.L[0, 1]))) and np.all(np.isnan(np.asarray(xs[0, 1])))
+    for k in range(batch):
+        for j in range(2):
+            if k == 0 and j == 1:
+                continue
+            ref = np.asarray(pairs[k, j])
+            _close(facs.L[k, j], np.linalg.cholesky(ref), FACTOR_RTOL)
+            _close(xs[k, j], np.linalg.solve(ref, bs[k]), SOLVE_RTOL)
