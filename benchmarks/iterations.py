@@ -19,8 +19,9 @@ compile); two workers at a time.
    interior point's internal constants (``jaxmpc._interior_point``'s
    module-level settings, patched in the worker before tracing; a study, not
    an interface): cold-start multipliers, initial slack floor, Gauss–Newton damping, the two tests
-   that replace an exact direction by the Gauss–Newton one, and the exact
-   Hessian removed altogether (Gauss–Newton every iteration).
+   that replace an exact direction by the Gauss–Newton one, the end-game
+   blend, and the exact Hessian removed altogether (Gauss–Newton every
+   iteration).
 3. Warm starts: 100 trot problems, each solved once, then a similar problem
    (same gait, phase and command, the measured state moved by up to 5 mm,
    0.02 rad, 0.05 m/s, 0.05 rad/s) solved cold, from the first solution's
@@ -71,7 +72,10 @@ VARIANTS = {
                        {"_EXACT_MIN_STEP": 0.2}),
     "exact backtracks 1": ("… or after 1 line-search cut (default 3)", {}, {"_EXACT_MAX_BACKTRACK": 1}),
     "exact backtracks 6": ("… or after 6 cuts (never)", {}, {"_EXACT_MAX_BACKTRACK": 6}),
-    "gauss-newton only": ("no exact Hessian: the damped Gauss–Newton direction every iteration", {}, {}),
+    "no end-game blend": ("in the end game (complementarity ≤ 10 × tolerance, ∇²L indefinite) the damped "
+                          "Gauss–Newton direction, not the blend θ = 0.75", {}, {"_ENDGAME_COMPLEMENTARITY": -1.0}),
+    "gauss-newton only": ("no exact Hessian: the damped Gauss–Newton direction every iteration", {},
+                          {"_ENDGAME_COMPLEMENTARITY": -1.0}),
 }
 
 

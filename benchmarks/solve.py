@@ -85,7 +85,7 @@ class Sizes:
 
 
 FULL = Sizes(latency_n=120, slsqp_n=30, batches=(1, 16, 64, 256, 1024, 4096), pool=1024, repeats=5,
-             study_n=200, horizon_n=40, horizons=(2, 3, 4, 5, 6), cases_n=100, float32_n=100,
+             study_n=1000, horizon_n=40, horizons=(2, 3, 4, 5, 6), cases_n=100, float32_n=100,
              float32_batches=(1, 16, 64, 256, 1024), peak_n=2048, section_timeout=5400.0)
 QUICK = Sizes(latency_n=100, slsqp_n=5, batches=(1, 16, 64, 256), pool=256, repeats=3,
               study_n=30, horizon_n=10, horizons=(2, 3, 4, 5, 6), cases_n=20, float32_n=30,

@@ -154,15 +154,20 @@ def newton_matrices(der: Derivatives, s, lam, var_mask, prox) -> NewtonMatrices:
                           damping=_GN_DAMPING * jnp.diag(var_mask.astype(base.dtype)))
 
 
-def _factor_differentiable(mats: NewtonMatrices, dtype):
+def _factor_differentiable(mats: NewtonMatrices, dtype, end_game):
     """``(Cholesky, θ)`` in plain JAX (reverse-mode differentiable, for the unrolled mode).
 
-    θ is picked without differentiating the trial factorisation (a failed one
-    is NaN, which would leak into the gradient through the selection); then the
-    chosen matrix is factorised once.
+    θ = 1 (exact) where that factorises, else ``_ENDGAME_THETA`` in the end
+    game where that blend factorises, else 0 (Gauss–Newton).  θ is picked
+    without differentiating the trial factorisations (a failed one is NaN,
+    which would leak into the gradient through the selection); then the chosen
+    matrix is factorised once.
     """
-    ok = jnp.all(jnp.isfinite(_linalg.cholesky(lax.stop_gradient(mats.exact())).L))
-    theta = jnp.where(ok, 1.0, 0.0).astype(dtype)
+    def factorises(theta):
+        return jnp.all(jnp.isfinite(_linalg.cholesky(lax.stop_gradient(mats.blend(theta))).L))
+
+    late = end_game & factorises(_ENDGAME_THETA)
+    theta = jnp.where(factorises(1.0), 1.0, jnp.where(late, _ENDGAME_THETA, 0.0)).astype(dtype)
     return _linalg.cholesky(mats.blend(theta)), theta
 
 
@@ -213,6 +218,16 @@ _WARM_FLOOR = 1e-3
 # An exact-Hessian step cut this many times by the line search is replaced by the
 # Gauss–Newton one (when that one's accepted step is longer).
 _EXACT_MAX_BACKTRACK = 3
+# End game: once the average complementarity is within _ENDGAME_COMPLEMENTARITY times its
+# tolerance and ∇²L is still not positive definite, the damped Gauss–Newton direction only
+# crawls: it sees positive curvature along a valley where the exact Hessian has negative
+# curvature, and perturbed bound problems slid down such valleys for 40 iterations at full
+# steps towards the optimum IPOPT reached in 16–29.  There the blend
+# H_gn + θ(H_dyn + P) + (1 − θ)δI (NewtonMatrices.blend) with θ = _ENDGAME_THETA keeps most
+# of the dynamics curvature and is taken where it factorises (benchmarks/iterations.py,
+# "no end-game blend" against "default").
+_ENDGAME_THETA = 0.75
+_ENDGAME_COMPLEMENTARITY = 10.0
 # Below this primal infeasibility (scaled units) steps must decrease the barrier objective.
 _THETA_MIN = 1e-4
 # Stationarity is relative to the larger of ‖∇f‖∞ at the iterate and ‖∇f‖∞ at the start
@@ -334,8 +349,9 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
     """One interior-point iteration; ``prox`` is :func:`proximal_weights` (constant, computed once by ``run``).
 
     ``branch_free``: the same iterate computed with the same work whatever the
-    data (for batches in lock step, :mod:`jaxmpc._compaction`): both Newton
-    matrices factorised as one pair (one LAPACK call), both directions as one pair, every
+    data (for batches in lock step, :mod:`jaxmpc._compaction`): the exact, the
+    end-game blend and the Gauss–Newton matrices factorised in one LAPACK call,
+    both directions (exact, fallback) as one pair, every
     line-search candidate of both evaluated together, and the choice between
     them made by selection.  Otherwise real branches skip what is not needed
     (one problem at a time).
@@ -400,10 +416,13 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
 
     if branch_free and not options.unrolled:
         mats = newton_matrices(der, s, lam, var_mask, prox)
-        # One LAPACK call for the pair, and solves that depend on it and on each other: the
-        # one-batched-call-in-flight rule under which LAPACK does not deadlock (jaxmpc._linalg).
-        pair = _linalg.stacked_factor(jnp.stack([mats.exact(), mats.gauss_newton()]))
-        exact_ok = jnp.all(jnp.isfinite(pair.L[0]))
+        # One LAPACK call for the three matrices, and solves that depend on it and on each other:
+        # the one-batched-call-in-flight rule under which LAPACK does not deadlock (jaxmpc._linalg).
+        trio = _linalg.stacked_factor(jnp.stack([mats.exact(), mats.blend(_ENDGAME_THETA), mats.gauss_newton()]))
+        ok = jnp.all(jnp.isfinite(trio.L), axis=(-2, -1))
+        exact_ok = ok[0]
+        late = ~exact_ok & (mu <= _ENDGAME_COMPLEMENTARITY * tol_c) & ok[1]  # the branched fallback's choice
+        pair = jax.tree_util.tree_map(lambda a: jnp.stack([a[0], jnp.where(late, a[1], a[2])]), trio)
         dirs = jax.vmap(lambda f: direction(f, _linalg.stacked_solve))(pair)
         ks = jax.vmap(ladder)(dirs)
         first = lambda t: jax.tree_util.tree_map(lambda a: a[0], t)  # noqa: E731
@@ -413,7 +432,8 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
         d, k_ls, exact = _choose(exact_ok, _exact_is_good(exact_ok, d_exact, k_exact), d_exact, k_exact,
                                  second(dirs), ks[1])
     elif options.unrolled:  # reverse-differentiated: all candidates at once
-        L, exact = _factor_differentiable(newton_matrices(der, s, lam, var_mask, prox), s.dtype)
+        L, exact = _factor_differentiable(newton_matrices(der, s, lam, var_mask, prox), s.dtype,
+                                          mu <= _ENDGAME_COMPLEMENTARITY * tol_c)
         d = direction(L, _linalg.cho_solve)
         k_ls = ladder(d)
     else:
@@ -441,7 +461,18 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
         # each direction is computed once.
         d_exact, k_exact = lax.cond(exact_ok, along(lambda: f_exact), skipped, None)
         good = _exact_is_good(exact_ok, d_exact, k_exact)
-        d_gn, k_gn = lax.cond(good, skipped, along(lambda: _linalg.factor(mats.gauss_newton())), None)
+        # In the end game the fallback is the blend of NewtonMatrices where it factorises.
+        end_game = ~exact_ok & (mu <= _ENDGAME_COMPLEMENTARITY * tol_c)
+
+        def fallback():
+            def blended(_):
+                f_blend = _linalg.factor(mats.blend(_ENDGAME_THETA))
+                return lax.cond(jnp.all(jnp.isfinite(f_blend.L)), lambda _: f_blend,
+                                lambda _: _linalg.factor(mats.gauss_newton()), None)
+
+            return lax.cond(end_game, blended, lambda _: _linalg.factor(mats.gauss_newton()), None)
+
+        d_gn, k_gn = lax.cond(good, skipped, along(fallback), None)
         d, k_ls, exact = _choose(exact_ok, good, d_exact, k_exact, d_gn, k_gn)
     dz, ds, dl, ap, ad = d.dz, d.ds, d.dl, d.primal_step, d.dual_step
     ap = ap * _BACKTRACK ** k_ls.astype(z.dtype)

@@ -18,7 +18,7 @@ at a time does not hang (a single Cholesky per iteration ran on the same
 jax).  So :func:`stacked_factor` and :func:`stacked_solve` keep LAPACK under
 vmap for a caller that stacks what it factorises into one call and whose
 solves depend on that call and on each other (the branch-free iteration: its
-pair of matrices is one ``(2, n, n)`` stack).
+three matrices are one ``(3, n, n)`` stack).
 
 Blocked algorithm: left-looking with a static block size; each diagonal block
 is factorised column by column and its inverse kept, the panel below it is a

@@ -115,8 +115,8 @@ def test_not_positive_definite_gives_nan_not_an_error(blocked):
 
 @pytest.mark.parametrize("lapack", [True, False], ids=["one LAPACK call", "several CPU devices: blocked"])
 def test_stacked_factor_and_solve_under_vmap(lapack, monkeypatch):
-    """The branch-free iteration's pair: a (2, n, n) stack per member, vmapped over members, one factor
-    call; the second member of each pair not positive definite, so NaN there only."""
+    """A stack of matrices per member (the branch-free iteration factorises three so), here (2, n, n),
+    vmapped over members, one factor call; one matrix not positive definite, so NaN there only."""
     monkeypatch.setattr(_linalg, "_lapack_batches_safely", lambda: lapack)
     n, batch = 13, 3
     Ms, bs = zip(*(_spd(n, 200 + k) for k in range(batch)))
