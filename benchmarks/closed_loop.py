@@ -195,6 +195,11 @@ def ipopt_in_loop(problems, running, loop_s: float, solver_s: float, plans=None)
             "robot_s_per_s": DURATION / loop}
 
 
+def _compile_s(r: dict) -> float:
+    """A row's compile time: its first call (compile and one run) less the median run."""
+    return max(r["first_call_s"] - r["median_s"], 0.0)
+
+
 def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, started: str, total_s: float,
            two: dict | None = None) -> str:
     from benchmarks._machine import machine_table
@@ -226,7 +231,7 @@ def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, sta
         mode = "1 (lax.map)" if r.get("chunk") == 1 else ("all (vmap)" if r.get("chunk") is None else str(r["chunk"]))
         lines.append(f"| {r['batch']} | {mode} | {r['robot_s_per_s']:.1f} | {r['median_s']:.3f} ({r['min_s']:.3f}–"
                      f"{r['max_s']:.3f}) | {r['repeats']} | {r['first_call_s']:.1f} | "
-                     f"{max(r['first_call_s'] - r['median_s'], 0.0):.1f} | {share} | {r['fallen']} | "
+                     f"{_compile_s(r):.1f} | {share} | {r['fallen']} | "
                      f"{r['failures']} | {r['iterations_mean']:.2f} ({r['max_iterations']}) |")
     if two is not None:
         lines.append(f"| {two['batch']} | {two['processes']} processes pinned to one core each, lax.map in each | "
@@ -235,13 +240,13 @@ def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, sta
     best = max(results + ([two] if two else []), key=lambda r: r["robot_s_per_s"])
     one = next(r for r in results if r["batch"] == 1)
     where = f"batch {best['batch']}" + (f" on {best['processes']} processes" if "processes" in best else "")
-    slowest = max(results, key=lambda r: r["first_call_s"] - r["median_s"])
+    slowest = max(results, key=_compile_s)
     lines += ["", f"Best: {best['robot_s_per_s']:.1f} robot-s/s at {where} "
               f"({best['robot_s_per_s'] / TARGET:.2f}× the target). Solver share: the same batch run once more with the "
               "solver capped at 0 iterations (one evaluation per solve; the RK4 truth model, problem building and the "
               "scan unchanged); the difference in wall time, scaled by (iterations + 1) / iterations, over the loop's "
               f"wall time. Not measured above batch {SHARE_MAX_BATCH}. Longest compile: "
-              f"{max(slowest['first_call_s'] - slowest['median_s'], 0.0):.1f} s (batch {slowest['batch']}, "
+              f"{_compile_s(slowest):.1f} s (batch {slowest['batch']}, "
               f"{'lax.map' if slowest.get('chunk') == 1 else 'vmap'}).", ""]
     if ipopt is not None:
         jx_conv = ipopt.get("jaxmpc_converged")

@@ -362,6 +362,8 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
     meas = measures(der, s * lam, lam, state, problem, lay, options)
     m, mu = meas.rows, meas.complementarity
     tol_c = options.tolerances(z.dtype)[2]
+    # The end game's complementarity test (_ENDGAME_COMPLEMENTARITY), used by all three iterations below.
+    near_end = mu <= _ENDGAME_COMPLEMENTARITY * tol_c
 
     r_p = der.g + s
 
@@ -421,7 +423,7 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
         trio = _linalg.stacked_factor(jnp.stack([mats.exact(), mats.blend(_ENDGAME_THETA), mats.gauss_newton()]))
         ok = jnp.all(jnp.isfinite(trio.L), axis=(-2, -1))
         exact_ok = ok[0]
-        late = ~exact_ok & (mu <= _ENDGAME_COMPLEMENTARITY * tol_c) & ok[1]  # the branched fallback's choice
+        late = ~exact_ok & near_end & ok[1]  # the branched fallback's choice
         pair = jax.tree_util.tree_map(lambda a: jnp.stack([a[0], jnp.where(late, a[1], a[2])]), trio)
         dirs = jax.vmap(lambda f: direction(f, _linalg.stacked_solve))(pair)
         ks = jax.vmap(ladder)(dirs)
@@ -432,8 +434,7 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
         d, k_ls, exact = _choose(exact_ok, _exact_is_good(exact_ok, d_exact, k_exact), d_exact, k_exact,
                                  second(dirs), ks[1])
     elif options.unrolled:  # reverse-differentiated: all candidates at once
-        L, exact = _factor_differentiable(newton_matrices(der, s, lam, var_mask, prox), s.dtype,
-                                          mu <= _ENDGAME_COMPLEMENTARITY * tol_c)
+        L, exact = _factor_differentiable(newton_matrices(der, s, lam, var_mask, prox), s.dtype, near_end)
         d = direction(L, _linalg.cho_solve)
         k_ls = ladder(d)
     else:
@@ -462,7 +463,7 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
         d_exact, k_exact = lax.cond(exact_ok, along(lambda: f_exact), skipped, None)
         good = _exact_is_good(exact_ok, d_exact, k_exact)
         # In the end game the fallback is the blend of NewtonMatrices where it factorises.
-        end_game = ~exact_ok & (mu <= _ENDGAME_COMPLEMENTARITY * tol_c)
+        end_game = ~exact_ok & near_end
 
         def fallback():
             def blended(_):
