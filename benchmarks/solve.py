@@ -1229,6 +1229,27 @@ def _machine_md(info: dict, quick: bool, sz: Sizes) -> str:
             + f"Sizes: {dataclasses.asdict(sz)}\n\n")
 
 
+# Every section's latest full-size result (JSON), from which benchmarks/RESULTS.md is written.
+STORE = ROOT / "benchmarks" / "solve_sections.json"
+
+
+def _load_store() -> dict:
+    try:
+        with open(STORE, encoding="utf-8") as fh:
+            return {n: r for n, r in json.load(fh).items() if n in SECTIONS}
+    except (OSError, json.JSONDecodeError):
+        return {}
+
+
+def _save_store(results: dict) -> None:
+    """Write STORE atomically (a temporary file in the same folder, then a rename)."""
+    with tempfile.NamedTemporaryFile("w", dir=STORE.parent, suffix=".tmp", delete=False, encoding="utf-8") as fh:
+        json.dump({n: results[n] for n in SECTIONS if n in results}, fh, default=_json_default, indent=0)
+        tmp = fh.name
+    os.chmod(tmp, 0o644)
+    os.replace(tmp, STORE)
+
+
 def build_report(results: dict, info: dict, quick: bool, sz: Sizes, started: str, total_s: float) -> str:
     out = [f"# jaxmpc solver benchmark\n\nWritten by `benchmarks/solve.py{' --quick' if quick else ''}` on "
            f"{started} (total {_fmt_s(total_s)}). Do not edit by hand.\n\n"
@@ -1237,6 +1258,9 @@ def build_report(results: dict, info: dict, quick: bool, sz: Sizes, started: str
            "seed)` draws (perturbed roll/pitch ±0.3 rad, horizontal velocity ±0.5 m/s, height ±0.05 m). "
            f"**Converged**, in every table and count below, {CONVERGED_MEANING}.\n\n"
            "Every ratio in this file is computed and printed by this script.\n\n"
+           + ("**Some sections are kept from earlier runs** of this script (`--sections` reran the others): "
+              "the section run log at the end gives each section's commit and date; the machine table is this "
+              "run's.\n\n" if any(r.get("run", {}).get("date") != started for r in results.values()) else "")
            + ("**A persistent JAX compilation cache is configured** (jax_compilation_cache_dir in the table "
               "below): compile times may be cache loads.\n\n" if info.get("jax_compilation_cache_dir") else ""),
            "## Machine and versions\n\n", _machine_md(info, quick, sz)]
@@ -1322,8 +1346,9 @@ def build_report(results: dict, info: dict, quick: bool, sz: Sizes, started: str
     out.append("## (i) Where an iteration spends its time (trot, one core)\n\n")
     out.append(parts("profile", "i") + failures("profile"))
     out.append("## Section run log\n\n" + table(
-        ["section", "ok", "attempts", "wall s"],
-        [[n, "yes" if r.get("ok") else "no", r.get("attempts"), f"{r.get('elapsed_s', 0):.0f}"] for n, r in results.items()]))
+        ["section", "ok", "attempts", "wall s", "commit", "run started"],
+        [[n, "yes" if r.get("ok") else "no", r.get("attempts"), f"{r.get('elapsed_s', 0):.0f}",
+          r.get("run", {}).get("git_commit", "–"), r.get("run", {}).get("date", "–")] for n, r in results.items()]))
     return "".join(out)
 
 
@@ -1408,6 +1433,11 @@ def main(argv=None) -> int:
     info = _machine.machine_info()
     started = time.strftime("%Y-%m-%d %H:%M:%S %Z")
     log(f"jaxmpc solver benchmark ({'quick' if args.quick else 'full'}): {len(names)} sections -> {out}")
+    # benchmarks/RESULTS.md is written from every section's latest result: those run now and,
+    # for a --sections run, the others as kept in STORE by earlier runs (each with its own
+    # commit and date in the run log), so that a partial rerun does not drop figures.
+    default_out = not (args.out or args.quick)
+    kept = _load_store() if default_out and args.sections else {}
     results = {}
     t_all = time.perf_counter()
     for k, name in enumerate(names):
@@ -1416,15 +1446,18 @@ def main(argv=None) -> int:
         log(f"== [{k + 1}/{len(names)}] {name}  (elapsed {_fmt_s(el)}, ETA {_fmt_s(eta)})")
         results[name] = run_section(name, args.quick, timeout, tiny=args.tiny)
         res = results[name]
+        res["run"] = {"git_commit": info["git_commit"], "date": started}
         log(f"== {name}: {'ok' if res.get('ok') else 'FAILED'} in {_fmt_s(res.get('elapsed_s', 0))}")
         if not res.get("ok"):
             log(res.get("error", "")[-2000:])
         # Write after every section, so an interrupted run still leaves its figures.
         out.parent.mkdir(parents=True, exist_ok=True)
-        text = build_report(results, info, args.quick, sz, started, time.perf_counter() - t_all)
-        if args.out or args.quick:
+        shown = {n: results.get(n, kept.get(n)) for n in SECTIONS if n in results or n in kept}
+        text = build_report(shown, info, args.quick, sz, started, time.perf_counter() - t_all)
+        if not default_out:
             out.write_text(text, encoding="utf-8")
         else:  # benchmarks/RESULTS.md holds one section per benchmark script
+            _save_store({**kept, **results})
             _machine.write_section(out, "solve", text)
     log(f"wrote {out} ({_fmt_s(time.perf_counter() - t_all)})")
     return 0

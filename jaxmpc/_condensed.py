@@ -14,6 +14,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxmpc import _linalg
 from jaxmpc._gaits import node_times
 from jaxmpc._layout import Layout, force_scale, slot_maps
 from jaxmpc._problem import Problem, arm_lag_of, objective
@@ -200,7 +201,7 @@ def _gauss_newton(sens: _Sensitivities, Zs, slots: _Slots, lever_weight, data: S
            + jnp.einsum("it,ic,is->cts", k_vel, Wx[:, 6:], k_vel))  # (6, T, T)
     dv_c = jnp.concatenate([jnp.swapaxes(sens.dv_e[:, :3], 0, 1), jnp.swapaxes(sens.dv_xy, 0, 1), sens.dv_z[None]],
                            axis=0)
-    H_gn = jnp.einsum("cts,csn->ctn", w_c, dv_c).reshape(6 * T, n).T @ dv_c.reshape(6 * T, n)
+    H_gn = _linalg.transposed_product(jnp.einsum("cts,csn->ctn", w_c, dv_c).reshape(6 * T, n), dv_c.reshape(6 * T, n))
     # E_footᵀ W_r (−∂p̂): the foothold–state cross terms.
     cross = -jnp.einsum("sk,sa,san->kan", slots.to_hold, lever_weight[:, :2], Zs[:, :2]).reshape(-1, n)
     cross = jnp.concatenate([jnp.zeros((3 * S, n), dtype), cross], axis=0)
@@ -237,7 +238,7 @@ def _torque_curvature(costate, Xs, sens: _Sensitivities, Zs, G, slots: _Slots, p
     # ρ–ψ and ψ–ψ parts: Σ_s (∂ρ_sᵀ (f_s × a')) ∂ψ_iᵀ + ½ Σ_i h_i ∂ψ_i ∂ψ_iᵀ, as one (T, n) product.
     u = to_stage.T @ jnp.einsum("scn,sc->sn", P_rho, jnp.cross(slots.f, a1))
     h = to_stage.T @ jnp.sum(a2 * jnp.cross(rho, slots.f), axis=-1)
-    M = (u + 0.5 * h[:, None] * P_psi).T @ P_psi
+    M = _linalg.transposed_product(u + 0.5 * h[:, None] * P_psi, P_psi)
     return M + jnp.pad(M_f, ((0, 0), (0, n - 3 * S)))
 
 

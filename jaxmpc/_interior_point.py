@@ -69,7 +69,7 @@ def barrier(jac_g, D, n):
     fric = jnp.einsum("sbc,st->sbtc", blocks, jnp.eye(S, dtype=D.dtype)).reshape(3 * S, 3 * S)
     fric = jnp.pad(fric, ((0, n - 3 * S), (0, n - 3 * S)))
     jr = jac_g[4 * S:]
-    return fric + (jr.T * D[4 * S:][None, :]) @ jr
+    return fric + _linalg.transposed_product(jr * D[4 * S:][:, None], jr)
 
 
 # Levenberg–Marquardt damping of the Gauss–Newton matrix, δ = 1 in the scaled variables

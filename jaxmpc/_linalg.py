@@ -31,9 +31,11 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 from jax.custom_batching import custom_vmap
 
-__all__ = ["CholeskyFactor", "cholesky", "cho_solve", "factor", "solve", "stacked_factor", "stacked_solve"]
+__all__ = ["CholeskyFactor", "cholesky", "cho_solve", "factor", "lapack_cholesky", "solve", "stacked_factor",
+           "stacked_solve", "transposed_product"]
 
 _BLOCK = 8
 
@@ -48,6 +50,19 @@ class CholeskyFactor(NamedTuple):
 
     L: jnp.ndarray
     inv_diag: jnp.ndarray
+
+
+def transposed_product(a, b):
+    """``aᵀ b`` for (k, n) ``a`` and (k, m) ``b``, with ``aᵀ`` first copied to an (n, k) array.
+
+    Written as ``a.T @ b`` XLA folds the transpose into the product, which then
+    contracts the leading axis of both operands; its CPU backend runs that form
+    through a generic kernel, not the fast matmul it uses for ``(n, k) @ (k, m)``
+    (also batched, under vmap).  The barrier keeps the copy: it costs n·k moves
+    against the product's 2·n·k·m operations (``benchmarks/vmap_profile.py``
+    shows the products).
+    """
+    return lax.optimization_barrier(a.T) @ b
 
 
 def _small_cholesky(A):
@@ -109,10 +124,20 @@ def cho_solve(factor: CholeskyFactor, rhs):
     return x[:n]
 
 
+def lapack_cholesky(M):
+    """LAPACK's lower Cholesky factor of (..., n, n) ``M`` from its lower triangle (NaN where not positive definite).
+
+    ``jnp.linalg.cholesky`` first symmetrises its input, ``(M + Mᵀ)/2``: a
+    transposing pass over every matrix.  The Newton matrices are symmetric by
+    construction up to round-off, and LAPACK reads one triangle anyway.
+    """
+    return lax.linalg.cholesky(M, symmetrize_input=False)
+
+
 def _lapack_factor(M, block: int = _BLOCK) -> CholeskyFactor:
     n = M.shape[0]
     nb = -(-n // block)
-    L = jnp.linalg.cholesky(M)
+    L = lapack_cholesky(M)
     # Same layout as the blocked factor; the LAPACK solve ignores the inverses.
     return CholeskyFactor(L=L, inv_diag=jnp.zeros((nb, block, block), M.dtype))
 
@@ -134,7 +159,7 @@ def stacked_factor(M) -> CholeskyFactor:
     With several CPU devices in the process it falls back to :func:`cholesky`.
     """
     if _lapack_batches_safely():
-        return CholeskyFactor(L=jnp.linalg.cholesky(M), inv_diag=jnp.zeros(M.shape[:-2] + (0,), M.dtype))
+        return CholeskyFactor(L=lapack_cholesky(M), inv_diag=jnp.zeros(M.shape[:-2] + (0,), M.dtype))
     lead, n = M.shape[:-2], M.shape[-1]
     fac = jax.vmap(cholesky)(M.reshape((-1, n, n)))
     return jax.tree_util.tree_map(lambda a: a.reshape(lead + a.shape[1:]), fac)

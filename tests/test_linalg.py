@@ -5,8 +5,9 @@ blocked factor and solve against LAPACK on random SPD matrices, sizes that are
 and are not a multiple of the block; :func:`factor`/:func:`solve` under vmap
 (blocked path) against the single call (LAPACK path), including a factor made
 outside the batch; the branch-free iteration's stacked pair (one LAPACK call,
-or the blocked fallback) under vmap; and NaN, not an error, for a matrix that
-is not positive definite.
+or the blocked fallback) under vmap; NaN, not an error, for a matrix that
+is not positive definite; the LAPACK factor reading one triangle, and the
+transposed product.
 
 Tolerances:
     FACTOR_RTOL: the test matrices are A Aᵀ + n·I (condition number ≤ ~5), so
@@ -138,3 +139,33 @@ def test_stacked_factor_and_solve_under_vmap(lapack, monkeypatch):
             ref = np.asarray(pairs[k, j])
             _close(facs.L[k, j], np.linalg.cholesky(ref), FACTOR_RTOL)
             _close(xs[k, j], np.linalg.solve(ref, bs[k]), SOLVE_RTOL)
+
+
+def test_lapack_cholesky_reads_the_lower_triangle_only():
+    """What the factorisations use: the lower triangle decides (the upper one is not symmetrised in), the factor
+    is LAPACK's, and a matrix that is not positive definite gives NaN."""
+    n = 13
+    M, _ = _spd(n, 5)
+    junk = np.tril(M) + np.triu(np.full((n, n), 1e6), 1)  # garbage above the diagonal
+    _close(_linalg.lapack_cholesky(jnp.asarray(junk)), np.linalg.cholesky(M), FACTOR_RTOL)
+    w, V = np.linalg.eigh(M)
+    bad = (V * np.where(np.arange(n) == 0, -1.0, w)) @ V.T
+    assert np.any(np.isnan(np.asarray(_linalg.lapack_cholesky(jnp.asarray(bad)))))
+    L = jax.jit(jax.vmap(_linalg.lapack_cholesky))(jnp.asarray(np.stack([junk, bad])))
+    _close(L[0], np.linalg.cholesky(M), FACTOR_RTOL)
+    assert np.any(np.isnan(np.asarray(L[1])))
+
+
+def test_transposed_product_equals_numpy_and_differentiates():
+    """``transposed_product(a, b) = aᵀ b``, alone, under vmap and in its derivative (against numpy's product and
+    the derivative written out)."""
+    rng = np.random.default_rng(9)
+    a, b = rng.normal(size=(2, 7, 5)), rng.normal(size=(2, 7, 4))
+    _close(_linalg.transposed_product(jnp.asarray(a[0]), jnp.asarray(b[0])), a[0].T @ b[0], 1e-14)
+    _close(jax.jit(jax.vmap(_linalg.transposed_product))(jnp.asarray(a), jnp.asarray(b)),
+           np.einsum("bkn,bkm->bnm", a, b), 1e-14)
+    c = rng.normal(size=(5, 4))
+    # d/da Σ c ⊙ (aᵀ b) = b cᵀ
+    grad = jax.grad(lambda x: jnp.sum(jnp.asarray(c) * _linalg.transposed_product(x, jnp.asarray(b[0]))))(
+        jnp.asarray(a[0]))
+    _close(grad, b[0] @ c.T, 1e-14)
