@@ -1241,10 +1241,22 @@ def _load_store() -> dict:
         return {}
 
 
+def _kept(res: dict) -> dict:
+    """What build_report reads of a section's result: its markdown parts, the run record and the data that
+    the flop table (h) and the convergence table (e) use (per-problem lists cut to those fields)."""
+    data = res.get("data", {})
+    if "cold" in data:  # latency: (h) needs the cold solves' iterations and times
+        data = {"label": data.get("label"), "flops_body": data.get("flops_body"),
+                "cold": [{"iterations": r["iterations"], "time_s": r["time_s"]} for r in data["cold"]]}
+    elif not ("rows" in data or "line" in data or "float64" in data):
+        data = {}
+    return {**{k: v for k, v in res.items() if k != "data"}, "data": data}
+
+
 def _save_store(results: dict) -> None:
     """Write STORE atomically (a temporary file in the same folder, then a rename)."""
     with tempfile.NamedTemporaryFile("w", dir=STORE.parent, suffix=".tmp", delete=False, encoding="utf-8") as fh:
-        json.dump({n: results[n] for n in SECTIONS if n in results}, fh, default=_json_default, indent=0)
+        json.dump({n: _kept(results[n]) for n in SECTIONS if n in results}, fh, default=_json_default, indent=0)
         tmp = fh.name
     os.chmod(tmp, 0o644)
     os.replace(tmp, STORE)
