@@ -20,6 +20,10 @@ vmap for a caller that stacks what it factorises into one call and whose
 solves depend on that call and on each other (the branch-free iteration: its
 three matrices are one ``(3, n, n)`` stack).
 
+Two CPU kernel choices sit here too (``benchmarks/kernels.py``):
+:func:`transposed_product` for ``aᵀ b`` and :func:`lapack_cholesky`, LAPACK
+without ``jnp.linalg.cholesky``'s symmetrising pass.
+
 Blocked algorithm: left-looking with a static block size; each diagonal block
 is factorised column by column and its inverse kept, the panel below it is a
 matmul with that inverse, and the solves reuse the stored inverses.
@@ -59,8 +63,8 @@ def transposed_product(a, b):
     contracts the leading axis of both operands; its CPU backend runs that form
     through a generic kernel, not the fast matmul it uses for ``(n, k) @ (k, m)``
     (also batched, under vmap).  The barrier keeps the copy: it costs n·k moves
-    against the product's 2·n·k·m operations (``benchmarks/vmap_profile.py``
-    shows the products).
+    against the product's 2·n·k·m operations (``benchmarks/kernels.py`` times
+    the iteration without it).
     """
     return lax.optimization_barrier(a.T) @ b
 
