@@ -15,7 +15,7 @@ import subprocess
 import sys
 import time
 
-__all__ = ["git_commit", "machine_info", "machine_table", "peak_gflops", "write_section"]
+__all__ = ["git_commit", "machine_info", "machine_table", "peak_gflops", "pin_to_one_core", "write_section"]
 
 
 def _cpu_model() -> str:
@@ -50,6 +50,12 @@ def _mem_total_gib() -> float | None:
     except OSError:
         pass
     return None
+
+
+def pin_to_one_core() -> None:
+    """Pin this process to the first core it may use (where the OS supports affinity): one-core timings."""
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
 
 
 def git_commit() -> str:

@@ -123,16 +123,14 @@ def repeated_steps(options, branch_free: bool, repeats: int):
 
 def worker_step(gait: str, mode: str) -> dict:
     """µs per member and iteration of ``step`` (each member's step repeated STEP_REPEATS times)."""
-    import os
-
     import jax
     from jax import lax
 
     jax.config.update("jax_enable_x64", True)
+    from benchmarks import _machine
     from jaxmpc import _interior_point
 
-    if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    _machine.pin_to_one_core()
     (st, P, lay, prox), options = step_inputs(gait, STEP_BATCH, 1000)
     branch_free = mode == "lock step, branch-free"
     one = repeated_steps(options, branch_free, STEP_REPEATS)
@@ -190,6 +188,7 @@ def main(argv=None) -> int:
     from benchmarks import _machine
 
     started = time.strftime("%Y-%m-%d %H:%M %Z")
+    info = _machine.machine_info()  # at the start: the commit is the code that runs
     batches = [int(b) for b in args.batches.split(",")]
     rows = []
     for mode in MODES:
@@ -201,7 +200,6 @@ def main(argv=None) -> int:
         print(f"[batched] step cost: {mode}", file=sys.stderr, flush=True)
         steps.append(_run_worker(["step", args.gait, mode]))
 
-    info = _machine.machine_info()
     by = {(r["mode"], r["batch"]): r for r in rows}
     table = ["| batch | mode | compile s | solves/s (median) | min–max | mean iterations | slowest member | "
              "converged | ÷ `lax.map` |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]

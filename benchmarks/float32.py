@@ -24,7 +24,6 @@ Writes the ``float32`` section of ``benchmarks/RESULTS.md``.
 from __future__ import annotations
 
 import json
-import os
 import pathlib
 import subprocess
 import sys
@@ -102,12 +101,12 @@ def worker(x64: bool) -> dict:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    from benchmarks import _machine
+
     if argv[:1] == ["--worker"]:
-        if hasattr(os, "sched_setaffinity"):
-            os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+        _machine.pin_to_one_core()
         print(json.dumps(worker(argv[1] == "float64")))
         return 0
-    from benchmarks import _machine
 
     started = time.strftime("%Y-%m-%d %H:%M %Z")
     info = _machine.machine_info()  # at the start: the commit is the code that runs, whatever is edited meanwhile

@@ -19,7 +19,6 @@ machine's state; the ratios are per round.  Writes the ``kernels`` section of
 from __future__ import annotations
 
 import argparse
-import os
 import pathlib
 import sys
 import time
@@ -49,9 +48,9 @@ def main(argv=None) -> int:
     from benchmarks.batched import repeated_steps, step_inputs
     from jaxmpc import _linalg
 
-    if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    _machine.pin_to_one_core()
     started = time.strftime("%Y-%m-%d %H:%M %Z")
+    info = _machine.machine_info()  # at the start: the commit is the code that runs
     shipped = (_linalg.transposed_product, _linalg.lapack_cholesky)
     variants = {
         "shipped": shipped,
@@ -90,7 +89,6 @@ def main(argv=None) -> int:
                 diff = float(np.max(np.abs(outs[name, mode] - outs["shipped", mode])))
                 rows.append(f"| {gait} | {mode} | {name} | {np.median(t):.0f} | {t.min():.0f}–{t.max():.0f} | "
                             f"{np.median(ratio):.2f} ({ratio.min():.2f}–{ratio.max():.2f}) | {diff:.1e} |")
-    info = _machine.machine_info()
     lines = ["# CPU kernel choices: transposed products and the Cholesky's input", "",
              f"Written by `{info['script']}` on {started}, commit `{info['git_commit']}` (git describe --always "
              "--dirty). Do not edit by hand.", "", _machine.machine_table(info), "",

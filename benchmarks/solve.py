@@ -1063,8 +1063,9 @@ def sec_profile(sz: Sizes) -> dict:
     jax, jnp, _, S = _jax()
     from jax import lax
 
-    if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    from benchmarks import _machine
+
+    _machine.pin_to_one_core()
     problems, _ = make_problems("trot", PROFILE_BATCH, 2, 4, seed0=1000, label="profile trot")
     P = stack(problems)
     options = sized_options(problems)

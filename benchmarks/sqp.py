@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import pathlib
 import sys
 import time
@@ -144,8 +143,7 @@ def main(argv=None) -> int:
     jax.config.update("jax_enable_x64", True)
     from benchmarks import _machine
 
-    if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    _machine.pin_to_one_core()
     started = time.strftime("%Y-%m-%d %H:%M %Z")
     info = _machine.machine_info()  # at the start: the commit is the code that runs, whatever is edited meanwhile
     t_start = time.perf_counter()

@@ -77,9 +77,9 @@ def main() -> int:
     from benchmarks import _machine
     from benchmarks.batched import repeated_steps, step_inputs
 
-    if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    _machine.pin_to_one_core()
     started = time.strftime("%Y-%m-%d %H:%M %Z")
+    info = _machine.machine_info()  # at the start: the commit is the code that runs
     args, options = step_inputs("trot", BATCH, 1000)
 
     def program(width):
@@ -141,7 +141,6 @@ def main() -> int:
         if m:
             shapes[m.group(1)] = m.group(2)
 
-    info = _machine.machine_info()
     lines = ["# Where a lock-step iteration spends its time", "",
              f"Written by `{info['script']}` on {started}, commit `{info['git_commit']}` (git describe --always "
              "--dirty). Do not edit by hand.", "", _machine.machine_table(info), "",

@@ -466,12 +466,14 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
         end_game = ~exact_ok & near_end
 
         def fallback():
+            def gauss_newton(_):
+                return _linalg.factor(mats.gauss_newton())
+
             def blended(_):
                 f_blend = _linalg.factor(mats.blend(_ENDGAME_THETA))
-                return lax.cond(jnp.all(jnp.isfinite(f_blend.L)), lambda _: f_blend,
-                                lambda _: _linalg.factor(mats.gauss_newton()), None)
+                return lax.cond(jnp.all(jnp.isfinite(f_blend.L)), lambda _: f_blend, gauss_newton, None)
 
-            return lax.cond(end_game, blended, lambda _: _linalg.factor(mats.gauss_newton()), None)
+            return lax.cond(end_game, blended, gauss_newton, None)
 
         d_gn, k_gn = lax.cond(good, skipped, along(fallback), None)
         d, k_ls, exact = _choose(exact_ok, good, d_exact, k_exact, d_gn, k_gn)
