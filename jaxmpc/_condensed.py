@@ -18,7 +18,7 @@ from jaxmpc import _linalg
 from jaxmpc._gaits import node_times
 from jaxmpc._layout import Layout, force_scale, slot_maps
 from jaxmpc._problem import Problem, arm_lag_of, objective
-from jaxmpc._rollout import (StageData, friction, integrate, integration_matrices, rollout, stage_data,
+from jaxmpc._rollout import (StageData, friction, integration_matrices, rollout, stage_data,
                              stage_input, stage_variables)
 from jaxmpc._rotations import rot_z, skew
 
@@ -112,6 +112,11 @@ class _Slots(NamedTuple):
     to_stage: jnp.ndarray  # (S, T) one-hot stage of each slot (zero rows for padding)
     to_foot: jnp.ndarray  # (S, 4) one-hot foot
     to_hold: jnp.ndarray  # (S, P) one-hot foothold
+    # The transposes, built as such: sums over slots are then plain (T, S) @ (S, ·) products;
+    # written ``to_stage.T @ x`` they contract the leading axis of both operands, which XLA's
+    # CPU backend runs through a slow generic kernel (see _linalg.transposed_product).
+    of_stage: jnp.ndarray  # (T, S) the slots of each stage
+    of_hold: jnp.ndarray  # (P, S) the slots on each foothold
     valid: jnp.ndarray  # (S,) 1 for real slots
     active: jnp.ndarray  # (S,) 1 where the slot's stage is real
     r: jnp.ndarray  # (S, 3) lever arm
@@ -121,33 +126,44 @@ class _Slots(NamedTuple):
 
 
 class _Sensitivities(NamedTuple):
-    """Forward sensitivities of the states to z and the rate increments they integrate."""
+    """The forward sensitivities of the states to z that the derivatives use, and the rate increments.
 
-    Z: jnp.ndarray  # (T+1, 12, n) ∂x_i/∂z
+    Only the position, yaw and velocity sensitivities enter the derivatives (the
+    lever arms, the torque's ψ and the arm lag's ṗ); roll, pitch and the body
+    rates enter through their rate increments alone (the Gauss–Newton part), so
+    they are never integrated.
+    """
+
+    pv: jnp.ndarray  # (T+1, 2, 3, n) ∂p̂_i/∂z and ∂ṗ_i/∂z, node-major
+    psi: jnp.ndarray  # (T+1, n) ∂ψ_i/∂z
     dv_e: jnp.ndarray  # (T, 6, n) direct rate increments Δt ∂a/∂z
     dv_xy: jnp.ndarray  # (T, 2, n) roll and pitch rate increments, all terms
     dv_z: jnp.ndarray  # (T, n) yaw rate increments, all terms
 
 
-def _sensitivities(BE, A, dt) -> _Sensitivities:
-    """``Z_{i+1} = A_i Z_i + B_i E_i`` without a sequential loop.
+def _sensitivities(dv_e, A, dt) -> _Sensitivities:
+    """``Z_{i+1} = A_i Z_i + B_i E_i`` without a sequential loop, from the rate increments ``dv_e`` (rows 6–11 of B_i E_i).
 
     ``A_i = A0_i + N_i`` with ``A0_i = [[I, Δt I], [0, I]]`` (integration) and
     ``N_i = (Δt²/2; Δt)·∂a/∂x``, where (see :func:`jaxmpc._rollout.rollout`)
     ∂a/∂x is zero but for the angular rows in the columns p̂, ψ and ṗ, and
     ∂α_z/∂ψ = 0: the translation sensitivities integrate ``B_i E_i`` alone,
     the yaw ones add the terms in those, roll and pitch the terms in all three.
+    Integrated node-major (``(T+1, 2, ...)``: position and rate of a node side
+    by side), so that the per-slot rows are one product with the slot-to-stage
+    map and no channel is copied into a stacked ``(T+1, 12, n)`` array.
     """
-    dv_e = BE[:, 6:, :]  # (T, 6, n) rate increments Δt ∂a/∂z
+    T = dt.shape[0]
+    k_pos, k_vel, _ = integration_matrices(dt)
     dv_n = A[:, 9:, :]  # (T, 3, 12) Δt ∂α/∂x (columns p̂, ψ, ṗ; the ω block of A is the identity)
-    z_p, z_v = integrate(0.0, 0.0, dv_e[:, :3], dt)  # (T+1, 3, n)
-    dv_z = dv_e[:, 5] + jnp.sum(dv_n[:, 2, 0:3, None] * z_p[:-1] + dv_n[:, 2, 6:9, None] * z_v[:-1], axis=1)
-    z_psi, z_wz = integrate(0.0, 0.0, dv_z, dt)  # (T+1, n)
-    dv_xy = dv_e[:, 3:5] + jnp.sum(dv_n[:, :2, 0:3, None] * z_p[:-1, None] + dv_n[:, :2, 6:9, None] * z_v[:-1, None],
-                                   axis=2) + dv_n[:, :2, 5, None] * z_psi[:-1, None]
-    z_th, z_wxy = integrate(0.0, 0.0, dv_xy, dt)  # (T+1, 2, n)
-    Z = jnp.concatenate([z_p, z_th, z_psi[:, None], z_v, z_wxy, z_wz[:, None]], axis=1)  # (T+1, 12, n)
-    return _Sensitivities(Z=Z, dv_e=dv_e, dv_xy=dv_xy, dv_z=dv_z)
+    k_node = jnp.stack([k_pos, k_vel], axis=1).reshape(2 * (T + 1), T)  # rows (node, position/rate)
+    pv = (k_node @ dv_e[:, :3].reshape(T, -1)).reshape((T + 1, 2) + dv_e[:, :3].shape[1:])  # (T+1, 2, 3, n)
+    z_p, z_v = pv[:-1, 0], pv[:-1, 1]
+    dv_z = dv_e[:, 5] + jnp.sum(dv_n[:, 2, 0:3, None] * z_p + dv_n[:, 2, 6:9, None] * z_v, axis=1)
+    psi = k_pos @ dv_z  # (T+1, n)
+    dv_xy = dv_e[:, 3:5] + jnp.sum(dv_n[:, :2, 0:3, None] * z_p[:, None] + dv_n[:, :2, 6:9, None] * z_v[:, None],
+                                   axis=2) + dv_n[:, :2, 5, None] * psi[:-1, None]
+    return _Sensitivities(pv=pv, psi=psi, dv_e=dv_e, dv_xy=dv_xy, dv_z=dv_z)
 
 
 def _costates(lx, A, terminal, dt):
@@ -180,7 +196,7 @@ def _costates(lx, A, terminal, dt):
     return jnp.concatenate([c_p, c_ang, c_v, c_rate], axis=1)
 
 
-def _gauss_newton(sens: _Sensitivities, Zs, slots: _Slots, lever_weight, data: StageData, problem: Problem, fs):
+def _gauss_newton(sens: _Sensitivities, Zs_p, slots: _Slots, lever_weight, data: StageData, problem: Problem, fs):
     """``Σ Jᵀ W J`` over the state rows ``Z_i`` and the stance lever-arm rows ``G_s`` (positive semi-definite).
 
     ``W_r`` (``lever_weight``, (S, 3)) holds the lever-arm weights (cost and
@@ -191,11 +207,11 @@ def _gauss_newton(sens: _Sensitivities, Zs, slots: _Slots, lever_weight, data: S
     of 12(T+1).
     """
     T = data.dt.shape[0]
-    n = Zs.shape[-1]
+    n = Zs_p.shape[-1]
     S = slots.valid.shape[0]
-    dtype = Zs.dtype
+    dtype = Zs_p.dtype
     Wx = 2 * jnp.concatenate([data.node_weight[:, None] * problem.Q[None, :], problem.QT[None]], axis=0)  # (T+1, 12)
-    Wx = Wx + jnp.pad(slots.to_stage.T @ lever_weight, ((0, 1), (0, 9)))  # the ∂p̂ᵀ W_r ∂p̂ part of G_sᵀ W_r G_s
+    Wx = Wx + jnp.pad(slots.of_stage @ lever_weight, ((0, 1), (0, 9)))  # the ∂p̂ᵀ W_r ∂p̂ part of G_sᵀ W_r G_s
     k_pos, k_vel, _ = integration_matrices(data.dt)
     w_c = (jnp.einsum("it,ic,is->cts", k_pos, Wx[:, :6], k_pos)
            + jnp.einsum("it,ic,is->cts", k_vel, Wx[:, 6:], k_vel))  # (6, T, T)
@@ -203,23 +219,24 @@ def _gauss_newton(sens: _Sensitivities, Zs, slots: _Slots, lever_weight, data: S
                            axis=0)
     H_gn = _linalg.transposed_product(jnp.einsum("cts,csn->ctn", w_c, dv_c).reshape(6 * T, n), dv_c.reshape(6 * T, n))
     # E_footᵀ W_r (−∂p̂): the foothold–state cross terms.
-    cross = -jnp.einsum("sk,sa,san->kan", slots.to_hold, lever_weight[:, :2], Zs[:, :2]).reshape(-1, n)
+    cross = -(slots.of_hold @ (lever_weight[:, :2, None] * Zs_p[:, :2]).reshape(S, 2 * n)).reshape(-1, n)
     cross = jnp.concatenate([jnp.zeros((3 * S, n), dtype), cross], axis=0)
     diag = jnp.concatenate([(2 * fs**2 * slots.active[:, None] * slots.R[:, 3:]).reshape(-1),
-                            (slots.to_hold.T @ lever_weight[:, :2]).reshape(-1)])
+                            (slots.of_hold @ lever_weight[:, :2]).reshape(-1)])
     return H_gn + cross + cross.T + jnp.diag(diag)
 
 
-def _torque_curvature(costate, Xs, sens: _Sensitivities, Zs, G, slots: _Slots, problem: Problem, fs):
+def _torque_curvature(costate, Xs, sens: _Sensitivities, Zs_v, Zs_psi, G, slots: _Slots, problem: Problem, fs):
     """The costate-weighted curvature of the torque of (5): ``M`` (n, n) with ``∇²L = H_gn + M + Mᵀ``.
 
     ``s_i = a·Σ_j ρ_j × f_j`` with ``a = R_z(ψ) w``, ``w = (Δt²/2 λ_Θ + Δt λ_ω)/Ī``,
     ``ρ_j = r_j − arm_lag Δt ṗ``.  ``∂²s/∂ρ∂f = −[a]×``, ``∂²s/∂ψ∂ρ_j = f_j × a'``,
     ``∂²s/∂ψ∂f_j = a' × ρ_j``, ``∂²s/∂ψ² = Σ_j a''·(ρ_j × f_j)``, with
-    ``a' = e_z × a`` and ``a'' = e_z × a'``.  The force columns are per-slot
-    blocks, the ψ–ψ and ψ–ρ parts one ``(T, n)`` product.
+    ``a' = e_z × a`` and ``a'' = e_z × a'``.  M is defined up to its
+    antisymmetric part: the force–state curvature sits in its force rows,
+    per-slot blocks, and the ψ–ψ and ψ–ρ parts are one ``(T, n)`` product.
     """
-    n = Zs.shape[-1]
+    n = Zs_v.shape[-1]
     S = slots.valid.shape[0]
     dt = problem.dt
     to_stage = slots.to_stage
@@ -230,16 +247,17 @@ def _torque_curvature(costate, Xs, sens: _Sensitivities, Zs, G, slots: _Slots, p
     a2 = jnp.stack([-a[:, 0], -a[:, 1], zero], axis=-1)
     lag = to_stage @ (arm_lag_of(problem) * dt)  # (S,)
     rho = slots.r - lag[:, None] * (to_stage @ Xs[:, 6:9])
-    P_rho = G - lag[:, None, None] * Zs[:, 6:9]  # (S, 3, n)
-    P_psi = sens.Z[:-1, 5, :]  # (T, n)
-    # Force columns (slot s, component b): Σ_c ∂ρ_c ∂f_b (−[a]×)_cb + ∂ψ (a' × ρ)_b, per f_s.
-    M_f = fs * (jnp.einsum("scn,scb->nsb", P_rho, -_skew(a))
-                + jnp.einsum("sn,sb->nsb", Zs[:, 5], jnp.cross(a1, rho))).reshape(n, 3 * S)
+    P_rho = G - lag[:, None, None] * Zs_v  # (S, 3, n)
+    P_psi = sens.psi[:-1]  # (T, n)
+    # Force rows (slot s, component b): Σ_c ([a]×)_bc ∂ρ_c + (a' × ρ)_b ∂ψ, per f_s; the force columns
+    # of M transposed (only M + Mᵀ counts), so that each slot's block is a plain (3, 3) @ (3, n) product.
+    M_f = fs * (jnp.einsum("sbc,scn->sbn", _skew(a), P_rho)
+                + Zs_psi[:, None, :] * jnp.cross(a1, rho)[:, :, None]).reshape(3 * S, n)
     # ρ–ψ and ψ–ψ parts: Σ_s (∂ρ_sᵀ (f_s × a')) ∂ψ_iᵀ + ½ Σ_i h_i ∂ψ_i ∂ψ_iᵀ, as one (T, n) product.
-    u = to_stage.T @ jnp.einsum("scn,sc->sn", P_rho, jnp.cross(slots.f, a1))
-    h = to_stage.T @ jnp.sum(a2 * jnp.cross(rho, slots.f), axis=-1)
+    u = slots.of_stage @ jnp.einsum("scn,sc->sn", P_rho, jnp.cross(slots.f, a1))
+    h = slots.of_stage @ jnp.sum(a2 * jnp.cross(rho, slots.f), axis=-1)
     M = _linalg.transposed_product(u + 0.5 * h[:, None] * P_psi, P_psi)
-    return M + jnp.pad(M_f, ((0, 0), (0, n - 3 * S)))
+    return M + jnp.pad(M_f, ((0, n - 3 * S), (0, 0)))
 
 
 def _friction_jacobian(problem: Problem, lay: Layout, n: int, dtype):
@@ -290,22 +308,30 @@ def derivatives(z, lam, problem, lay) -> Derivatives:
     # B_i's force columns at the slots (S, 12, 3) and foothold columns (S, 12, 2), per newton and metre.
     B_f = jnp.einsum("st,sj,tajb->sab", to_stage, to_foot, B[:, :, :12].reshape(T, 12, 4, 3))
     B_p = jnp.einsum("st,sj,tajc->sac", to_stage, to_foot, B[:, :, 12:].reshape(T, 12, 4, 2))
-    BE = jnp.concatenate([jnp.einsum("st,sab->tasb", to_stage, fs * B_f).reshape(T, 12, 3 * S),
-                          jnp.einsum("st,sk,sac->takc", to_stage, to_hold, B_p).reshape(T, 12, 2 * P)], axis=-1)
-    sens = _sensitivities(BE, A, data.dt)
+    # Rows 6–11 of B_i E_i (the rate increments): the position rows follow from them (_sensitivities).
+    dv_e = jnp.concatenate([jnp.einsum("st,sab->tasb", to_stage, fs * B_f[:, 6:]).reshape(T, 6, 3 * S),
+                            jnp.einsum("st,sk,sac->takc", to_stage, to_hold, B_p[:, 6:]).reshape(T, 6, 2 * P)], axis=-1)
+    sens = _sensitivities(dv_e, A, data.dt)
 
     # Per-slot quantities in the paper's variables.
     U = U.reshape(T, 4, 2, 3)
     at_slot = lambda a: jnp.einsum("st,sj,tj...->s...", to_stage, to_foot, a)  # noqa: E731
-    slots = _Slots(to_stage=to_stage, to_foot=to_foot, to_hold=to_hold, valid=valid, active=to_stage @ data.active,
+    hold = lay.hold_index[lay.slot_stage, lay.slot_foot]
+    of_stage = ((jnp.arange(T)[:, None] == lay.slot_stage[None, :]) & lay.slot_valid[None, :]).astype(dtype)
+    of_hold = ((jnp.arange(P)[:, None] == hold[None, :]) & lay.slot_valid[None, :]).astype(dtype)
+    slots = _Slots(to_stage=to_stage, to_foot=to_foot, to_hold=to_hold, of_stage=of_stage, of_hold=of_hold,
+                   valid=valid, active=to_stage @ data.active,
                    r=at_slot(U[:, :, 0]), f=at_slot(U[:, :, 1]), uref=at_slot(problem.uref.reshape(T, 4, 2, 3)),
                    R=to_foot @ problem.R.reshape(4, 6))
     act, Rm, r, f = slots.active, slots.R, slots.r, slots.f
-    Zs = jnp.einsum("st,tan->san", to_stage, sens.Z[:-1])  # (S, 12, n) state sensitivity at the slot's stage
+    # The state sensitivities at each slot's stage: position and velocity (S, 2, 3, n), yaw (S, n).
+    Zs_pv = (to_stage @ sens.pv[:-1].reshape(T, -1)).reshape((S,) + sens.pv.shape[1:])
+    Zs_p, Zs_v = Zs_pv[:, 0], Zs_pv[:, 1]
+    Zs_psi = to_stage @ sens.psi[:-1]
     E_foot = jnp.concatenate([jnp.zeros((S, 2, 3 * S), dtype),
                               jnp.einsum("sk,ac->sakc", to_hold, jnp.eye(2, dtype=dtype)).reshape(S, 2, 2 * P)],
                              axis=-1)
-    G = jnp.concatenate([E_foot, jnp.zeros((S, 1, n), dtype)], axis=1) - Zs[:, :3]  # (S, 3, n) ∂r_s/∂z
+    G = jnp.concatenate([E_foot, jnp.zeros((S, 1, n), dtype)], axis=1) - Zs_p  # (S, 3, n) ∂r_s/∂z
     # Reach (23) at the slots.
     lmax = problem.lmax
     d = r - at_slot(data.hips_w)
@@ -316,16 +342,16 @@ def derivatives(z, lam, problem, lay) -> Derivatives:
     dl_dr = 2 * act[:, None] * Rm[:, :3] * (r - slots.uref[:, 0]) + mu[:, None] * d / lmax  # (S, 3)
     dl_df = 2 * act[:, None] * Rm[:, 3:] * (f - slots.uref[:, 1])
     lx = 2 * data.node_weight[:, None] * problem.Q[None, :] * (Xs - data.xd)
-    lx = lx - jnp.pad(to_stage.T @ dl_dr, ((0, 0), (0, 9)))
+    lx = lx - jnp.pad(slots.of_stage @ dl_dr, ((0, 0), (0, 9)))
     terminal = 2 * problem.QT * (X[-1] - problem.xd[-1])
     costate = _costates(lx, A, terminal, data.dt)  # costate[i] = λ_{i+1}, stage i's multiplier
     cs = to_stage @ costate  # (S, 12)
     grad = jnp.concatenate([(fs * (dl_df + jnp.einsum("sab,sa->sb", B_f, cs))).reshape(-1),
-                            (to_hold.T @ (dl_dr[:, :2] + jnp.einsum("sac,sa->sc", B_p, cs))).reshape(-1)])
+                            (slots.of_hold @ (dl_dr[:, :2] + jnp.einsum("sac,sa->sc", B_p, cs))).reshape(-1)])
 
     lever_weight = valid[:, None] * (2 * act[:, None] * Rm[:, :3] + mu[:, None] / lmax)  # (S, 3) W_r
-    H_gn = _gauss_newton(sens, Zs, slots, lever_weight, data, problem, fs)
-    M = _torque_curvature(costate, Xs, sens, Zs, G, slots, problem, fs)
+    H_gn = _gauss_newton(sens, Zs_p, slots, lever_weight, data, problem, fs)
+    M = _torque_curvature(costate, Xs, sens, Zs_v, Zs_psi, G, slots, problem, fs)
     H = H_gn + M + M.T
 
     jac_fric = _friction_jacobian(problem, lay, n, dtype)
