@@ -4,7 +4,7 @@
 
 ``transposed_product`` (``aᵀ b`` with ``aᵀ`` copied first, for the
 Gauss–Newton, torque-curvature and barrier products) against ``a.T @ b``; and
-``lapack_cholesky`` (LAPACK from the lower triangle) against
+``lapack_cholesky`` (LAPACK on the transposed matrix, from its upper triangle) against
 ``jnp.linalg.cholesky`` (which symmetrises its input first).  The
 interior-point iteration (``step``) of 64 different problems at their case-D
 starting point, repeated 5 times per member, this process pinned to one core,

@@ -128,42 +128,56 @@ class _Slots(NamedTuple):
 class _Sensitivities(NamedTuple):
     """The forward sensitivities of the states to z that the derivatives use, and the rate increments.
 
-    Only the position, yaw and velocity sensitivities enter the derivatives (the
-    lever arms, the torque's ψ and the arm lag's ṗ); roll, pitch and the body
-    rates enter through their rate increments alone (the Gauss–Newton part), so
-    they are never integrated.
+    The linear acceleration of (5) is ``Σ f / m``: the translation rate
+    increments are ``Δt/m`` per newton of each slot's own force, so the
+    position and velocity sensitivities are those of one scalar per slot
+    (``lin``), the same for the three axes.  Only the position, yaw and velocity
+    sensitivities enter the derivatives (the lever arms, the torque's ψ and the
+    arm lag's ṗ); roll, pitch and the body rates enter through their rate
+    increments alone (the Gauss–Newton part), so they are never integrated.
     """
 
-    pv: jnp.ndarray  # (T+1, 2, 3, n) ∂p̂_i/∂z and ∂ṗ_i/∂z, node-major
+    lin: jnp.ndarray  # (T+1, 2, S) ∂p̂_i/∂f_s and ∂ṗ_i/∂f_s along f_s's own axis (scaled forces), node-major
     psi: jnp.ndarray  # (T+1, n) ∂ψ_i/∂z
-    dv_e: jnp.ndarray  # (T, 6, n) direct rate increments Δt ∂a/∂z
+    dv_lin: jnp.ndarray  # (T, S) translation rate increments per scaled newton of slot s, each axis
     dv_xy: jnp.ndarray  # (T, 2, n) roll and pitch rate increments, all terms
     dv_z: jnp.ndarray  # (T, n) yaw rate increments, all terms
 
 
-def _sensitivities(dv_e, A, dt) -> _Sensitivities:
-    """``Z_{i+1} = A_i Z_i + B_i E_i`` without a sequential loop, from the rate increments ``dv_e`` (rows 6–11 of B_i E_i).
+def _per_axis(x, n):
+    """``y[..., a, (s, b)] = x[..., s] δ_ab`` (..., 3, n) from (..., S): a per-slot scalar on each force's own axis."""
+    S = x.shape[-1]
+    eye = jnp.eye(3, dtype=x.dtype)
+    lead = (1,) * (x.ndim - 1)
+    y = (x[..., None, :, None] * eye.reshape(lead + (3, 1, 3))).reshape(x.shape[:-1] + (3, 3 * S))
+    return jnp.pad(y, [(0, 0)] * (y.ndim - 1) + [(0, n - 3 * S)])
 
-    ``A_i = A0_i + N_i`` with ``A0_i = [[I, Δt I], [0, I]]`` (integration) and
-    ``N_i = (Δt²/2; Δt)·∂a/∂x``, where (see :func:`jaxmpc._rollout.rollout`)
-    ∂a/∂x is zero but for the angular rows in the columns p̂, ψ and ṗ, and
-    ∂α_z/∂ψ = 0: the translation sensitivities integrate ``B_i E_i`` alone,
-    the yaw ones add the terms in those, roll and pitch the terms in all three.
-    Integrated node-major (``(T+1, 2, ...)``: position and rate of a node side
-    by side), so that the per-slot rows are one product with the slot-to-stage
-    map and no channel is copied into a stacked ``(T+1, 12, n)`` array.
+
+def _sensitivities(dv_lin, dv_ang, A, dt) -> _Sensitivities:
+    """``Z_{i+1} = A_i Z_i + B_i E_i`` without a sequential loop.
+
+    ``dv_lin`` (T, S): the translation rate increments of each slot's force
+    (rows 6–8 of ``B_i E_i``, per axis); ``dv_ang`` (T, 3, n): the angular
+    ones (rows 9–11).  ``A_i = A0_i + N_i`` with ``A0_i = [[I, Δt I], [0, I]]``
+    (integration) and ``N_i = (Δt²/2; Δt)·∂a/∂x``, where (see
+    :func:`jaxmpc._rollout.rollout`) ∂a/∂x is zero but for the angular rows in
+    the columns p̂, ψ and ṗ, and ∂α_z/∂ψ = 0: the translation sensitivities
+    integrate ``B_i E_i`` alone, the yaw ones add the terms in those, roll and
+    pitch the terms in all three.
     """
     T = dt.shape[0]
+    n = dv_ang.shape[-1]
     k_pos, k_vel, _ = integration_matrices(dt)
     dv_n = A[:, 9:, :]  # (T, 3, 12) Δt ∂α/∂x (columns p̂, ψ, ṗ; the ω block of A is the identity)
     k_node = jnp.stack([k_pos, k_vel], axis=1).reshape(2 * (T + 1), T)  # rows (node, position/rate)
-    pv = (k_node @ dv_e[:, :3].reshape(T, -1)).reshape((T + 1, 2) + dv_e[:, :3].shape[1:])  # (T+1, 2, 3, n)
-    z_p, z_v = pv[:-1, 0], pv[:-1, 1]
-    dv_z = dv_e[:, 5] + jnp.sum(dv_n[:, 2, 0:3, None] * z_p + dv_n[:, 2, 6:9, None] * z_v, axis=1)
+    lin = (k_node @ dv_lin).reshape(T + 1, 2, -1)
+    pv = _per_axis(lin[:-1], n)  # (T, 2, 3, n) at the stages
+    z_p, z_v = pv[:, 0], pv[:, 1]
+    dv_z = dv_ang[:, 2] + jnp.sum(dv_n[:, 2, 0:3, None] * z_p + dv_n[:, 2, 6:9, None] * z_v, axis=1)
     psi = k_pos @ dv_z  # (T+1, n)
-    dv_xy = dv_e[:, 3:5] + jnp.sum(dv_n[:, :2, 0:3, None] * z_p[:, None] + dv_n[:, :2, 6:9, None] * z_v[:, None],
-                                   axis=2) + dv_n[:, :2, 5, None] * psi[:-1, None]
-    return _Sensitivities(pv=pv, psi=psi, dv_e=dv_e, dv_xy=dv_xy, dv_z=dv_z)
+    dv_xy = dv_ang[:, :2] + jnp.sum(dv_n[:, :2, 0:3, None] * z_p[:, None] + dv_n[:, :2, 6:9, None] * z_v[:, None],
+                                    axis=2) + dv_n[:, :2, 5, None] * psi[:-1, None]
+    return _Sensitivities(lin=lin, psi=psi, dv_lin=dv_lin, dv_xy=dv_xy, dv_z=dv_z)
 
 
 def _costates(lx, A, terminal, dt):
@@ -203,8 +217,9 @@ def _gauss_newton(sens: _Sensitivities, Zs_p, slots: _Slots, lever_weight, data:
     reach curvature).  Σ_i Z_iᵀ W_i Z_i goes through the integration: each of
     the six (position, rate) channels c has ``Z_q = K_q δ_c``, ``Z_v = K_v δ_c``
     (δ_c (T, n) its rate increments), so its part is
-    ``δ_cᵀ (K_qᵀ W_q K_q + K_vᵀ W_v K_v) δ_c``: one product over 6T rows instead
-    of 12(T+1).
+    ``δ_cᵀ (K_qᵀ W_q K_q + K_vᵀ W_v K_v) δ_c``: one product over the 3T
+    angular rows; the three translation channels, whose ``δ_c`` is one scalar
+    per slot on its own axis (:class:`_Sensitivities`), give S × S blocks.
     """
     T = data.dt.shape[0]
     n = Zs_p.shape[-1]
@@ -215,9 +230,14 @@ def _gauss_newton(sens: _Sensitivities, Zs_p, slots: _Slots, lever_weight, data:
     k_pos, k_vel, _ = integration_matrices(data.dt)
     w_c = (jnp.einsum("it,ic,is->cts", k_pos, Wx[:, :6], k_pos)
            + jnp.einsum("it,ic,is->cts", k_vel, Wx[:, 6:], k_vel))  # (6, T, T)
-    dv_c = jnp.concatenate([jnp.swapaxes(sens.dv_e[:, :3], 0, 1), jnp.swapaxes(sens.dv_xy, 0, 1), sens.dv_z[None]],
-                           axis=0)
-    H_gn = _linalg.transposed_product(jnp.einsum("cts,csn->ctn", w_c, dv_c).reshape(6 * T, n), dv_c.reshape(6 * T, n))
+    dv_rot = jnp.concatenate([jnp.swapaxes(sens.dv_xy, 0, 1), sens.dv_z[None]], axis=0)  # (3, T, n)
+    H_gn = _linalg.transposed_product(jnp.einsum("cts,csn->ctn", w_c[3:], dv_rot).reshape(3 * T, n),
+                                      dv_rot.reshape(3 * T, n))
+    # Translation: (δ_s w_c δ_r) on the (s, c), (r, c) force entries, δ = dv_lin's columns.
+    lin_slots = slots.to_stage * sens.dv_lin.T  # (S, T)
+    tw = (lin_slots @ jnp.swapaxes(w_c[:3], 0, 1).reshape(T, 3 * T)).reshape(3 * S, T) @ sens.dv_lin  # (S·3, S)
+    H_lin = (tw.reshape(S, 3, S)[..., None] * jnp.eye(3, dtype=dtype)[None, :, None, :]).reshape(3 * S, 3 * S)
+    H_gn = H_gn + jnp.pad(H_lin, ((0, n - 3 * S), (0, n - 3 * S)))
     # E_footᵀ W_r (−∂p̂): the foothold–state cross terms.
     cross = -(slots.of_hold @ (lever_weight[:, :2, None] * Zs_p[:, :2]).reshape(S, 2 * n)).reshape(-1, n)
     cross = jnp.concatenate([jnp.zeros((3 * S, n), dtype), cross], axis=0)
@@ -308,24 +328,28 @@ def derivatives(z, lam, problem, lay) -> Derivatives:
     # B_i's force columns at the slots (S, 12, 3) and foothold columns (S, 12, 2), per newton and metre.
     B_f = jnp.einsum("st,sj,tajb->sab", to_stage, to_foot, B[:, :, :12].reshape(T, 12, 4, 3))
     B_p = jnp.einsum("st,sj,tajc->sac", to_stage, to_foot, B[:, :, 12:].reshape(T, 12, 4, 2))
-    # Rows 6–11 of B_i E_i (the rate increments): the position rows follow from them (_sensitivities).
-    dv_e = jnp.concatenate([jnp.einsum("st,sab->tasb", to_stage, fs * B_f[:, 6:]).reshape(T, 6, 3 * S),
-                            jnp.einsum("st,sk,sac->takc", to_stage, to_hold, B_p[:, 6:]).reshape(T, 6, 2 * P)], axis=-1)
-    sens = _sensitivities(dv_e, A, data.dt)
+    hold = lay.hold_index[lay.slot_stage, lay.slot_foot]
+    of_stage = ((jnp.arange(T)[:, None] == lay.slot_stage[None, :]) & lay.slot_valid[None, :]).astype(dtype)
+    of_hold = ((jnp.arange(P)[:, None] == hold[None, :]) & lay.slot_valid[None, :]).astype(dtype)
+    # The rate increments (rows 6–11 of B_i E_i; the position rows follow from them): the linear
+    # ones are Δt/m per newton of a slot's own force, along its axis (B's rows 6–8), the angular
+    # ones (rows 9–11) the torque's.
+    dv_lin = of_stage * (fs * (data.dt * (1.0 / problem.mass)))[:, None]  # (T, S)
+    dv_ang = jnp.concatenate([jnp.einsum("st,sab->tasb", to_stage, fs * B_f[:, 9:]).reshape(T, 3, 3 * S),
+                              jnp.einsum("st,sk,sac->takc", to_stage, to_hold, B_p[:, 9:]).reshape(T, 3, 2 * P)],
+                             axis=-1)
+    sens = _sensitivities(dv_lin, dv_ang, A, data.dt)
 
     # Per-slot quantities in the paper's variables.
     U = U.reshape(T, 4, 2, 3)
     at_slot = lambda a: jnp.einsum("st,sj,tj...->s...", to_stage, to_foot, a)  # noqa: E731
-    hold = lay.hold_index[lay.slot_stage, lay.slot_foot]
-    of_stage = ((jnp.arange(T)[:, None] == lay.slot_stage[None, :]) & lay.slot_valid[None, :]).astype(dtype)
-    of_hold = ((jnp.arange(P)[:, None] == hold[None, :]) & lay.slot_valid[None, :]).astype(dtype)
     slots = _Slots(to_stage=to_stage, to_foot=to_foot, to_hold=to_hold, of_stage=of_stage, of_hold=of_hold,
                    valid=valid, active=to_stage @ data.active,
                    r=at_slot(U[:, :, 0]), f=at_slot(U[:, :, 1]), uref=at_slot(problem.uref.reshape(T, 4, 2, 3)),
                    R=to_foot @ problem.R.reshape(4, 6))
     act, Rm, r, f = slots.active, slots.R, slots.r, slots.f
     # The state sensitivities at each slot's stage: position and velocity (S, 2, 3, n), yaw (S, n).
-    Zs_pv = (to_stage @ sens.pv[:-1].reshape(T, -1)).reshape((S,) + sens.pv.shape[1:])
+    Zs_pv = _per_axis((to_stage @ sens.lin[:-1].reshape(T, -1)).reshape(S, 2, S), n)
     Zs_p, Zs_v = Zs_pv[:, 0], Zs_pv[:, 1]
     Zs_psi = to_stage @ sens.psi[:-1]
     E_foot = jnp.concatenate([jnp.zeros((S, 2, 3 * S), dtype),

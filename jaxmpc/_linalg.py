@@ -22,7 +22,8 @@ three matrices are one ``(3, n, n)`` stack).
 
 Two CPU kernel choices sit here too (``benchmarks/kernels.py``):
 :func:`transposed_product` for ``aᵀ b`` and :func:`lapack_cholesky`, LAPACK
-without ``jnp.linalg.cholesky``'s symmetrising pass.
+on the transposed (row-major) matrix and without ``jnp.linalg.cholesky``'s
+symmetrising pass.
 
 Blocked algorithm: left-looking with a static block size; each diagonal block
 is factorised column by column and its inverse kept, the panel below it is a
@@ -129,13 +130,19 @@ def cho_solve(factor: CholeskyFactor, rhs):
 
 
 def lapack_cholesky(M):
-    """LAPACK's lower Cholesky factor of (..., n, n) ``M`` from its lower triangle (NaN where not positive definite).
+    """LAPACK's lower Cholesky factor of symmetric (..., n, n) ``M``, read from its upper triangle (NaN where
+    not positive definite).
 
-    ``jnp.linalg.cholesky`` first symmetrises its input, ``(M + Mᵀ)/2``: a
-    transposing pass over every matrix.  The Newton matrices are symmetric by
-    construction up to round-off, and LAPACK reads one triangle anyway.
+    The factor of ``Mᵀ``, which for a symmetric ``M`` is M's: LAPACK takes its
+    operand column-major, and the column-major ``Mᵀ`` is M's own row-major
+    storage, so XLA copies nothing and keeps the row-major layout in the
+    fusions that form M (given ``M``, it writes those column-major, and every
+    one of them then reads its row-major inputs across the grain).  Without
+    ``jnp.linalg.cholesky``'s symmetrising pass, ``(M + Mᵀ)/2``: the Newton
+    matrices are symmetric by construction up to round-off, and LAPACK reads
+    one triangle anyway (``benchmarks/kernels.py``).
     """
-    return lax.linalg.cholesky(M, symmetrize_input=False)
+    return lax.linalg.cholesky(jnp.swapaxes(M, -1, -2), symmetrize_input=False)
 
 
 def _lapack_factor(M, block: int = _BLOCK) -> CholeskyFactor:

@@ -6,7 +6,7 @@ and are not a multiple of the block; :func:`factor`/:func:`solve` under vmap
 (blocked path) against the single call (LAPACK path), including a factor made
 outside the batch; the branch-free iteration's stacked pair (one LAPACK call,
 or the blocked fallback) under vmap; NaN, not an error, for a matrix that
-is not positive definite; the LAPACK factor reading one triangle, and the
+is not positive definite; the LAPACK factor reading the upper triangle, and the
 transposed product.
 
 Tolerances:
@@ -141,12 +141,12 @@ def test_stacked_factor_and_solve_under_vmap(lapack, monkeypatch):
             _close(xs[k, j], np.linalg.solve(ref, bs[k]), SOLVE_RTOL)
 
 
-def test_lapack_cholesky_reads_the_lower_triangle_only():
-    """What the factorisations use: the lower triangle decides (the upper one is not symmetrised in), the factor
-    is LAPACK's, and a matrix that is not positive definite gives NaN."""
+def test_lapack_cholesky_reads_the_upper_triangle_only():
+    """What the factorisations use: the upper triangle decides (the lower one is not symmetrised in), the factor
+    is LAPACK's lower one, and a matrix that is not positive definite gives NaN."""
     n = 13
     M, _ = _spd(n, 5)
-    junk = np.tril(M) + np.triu(np.full((n, n), 1e6), 1)  # garbage above the diagonal
+    junk = np.triu(M) + np.tril(np.full((n, n), 1e6), -1)  # garbage below the diagonal
     _close(_linalg.lapack_cholesky(jnp.asarray(junk)), np.linalg.cholesky(M), FACTOR_RTOL)
     w, V = np.linalg.eigh(M)
     bad = (V * np.where(np.arange(n) == 0, -1.0, w)) @ V.T
