@@ -8,7 +8,7 @@ Three ways of running ``solve_problem`` over one batch of perturbed problems
 
 * ``chunk=1``: ``lax.map``, one member after another (each stops at its own
   iteration count; the CPU default of ``chunk="auto"``);
-* ``chunk="queue"``: 64 members in lock step with the branch-free iteration,
+* ``chunk="queue"``: ``QUEUE_SLOTS`` members in lock step with the branch-free iteration,
   each slot refilled from the batch when its member stops
   (``jaxmpc.solve_batch``);
 * ``chunk=None``: the whole batch vmapped (every member runs as long as the
@@ -16,7 +16,8 @@ Three ways of running ``solve_problem`` over one batch of perturbed problems
 
 Then the cost of one iteration per member: the iteration (``step``) of one
 problem at a time against 64 in lock step, branched (``lax.cond``, which vmap
-turns into both branches and a selection) and branch-free.
+turns into both branches and a selection) and branch-free, and branch-free at
+the queue's width (64 problems, ``QUEUE_SLOTS`` at a time).
 
 Every mode runs in its own process (a real compile, no shared in-memory
 cache); the compile time is the first call's time less the median of the
@@ -39,8 +40,11 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from jaxmpc._batching import QUEUE_SLOTS  # noqa: E402
+
 MODES = {"map": 1, "queue": "queue", "vmap": None}
-LABELS = {"map": "`lax.map`, one at a time (`chunk=1`)", "queue": "queued lock step, 64 slots (`chunk=\"queue\"`)",
+LABELS = {"map": "`lax.map`, one at a time (`chunk=1`)",
+          "queue": f"queued lock step, {QUEUE_SLOTS} slots (`chunk=\"queue\"`)",
           "vmap": "whole batch in lock step (`chunk=None`)"}
 VMAP_MAX_BATCH = 256  # the whole-batch mode pays the slowest member's iterations for every member
 REPEATS = 5
@@ -121,8 +125,9 @@ def repeated_steps(options, branch_free: bool, repeats: int):
     return one
 
 
-def worker_step(gait: str, mode: str) -> dict:
-    """µs per member and iteration of ``step`` (each member's step repeated STEP_REPEATS times)."""
+def worker_step(gait: str, mode: str, width: int) -> dict:
+    """µs per member and iteration of ``step`` (each member's step repeated STEP_REPEATS times), ``width``
+    members at a time in lock step (``lax.map`` over the groups)."""
     import jax
     from jax import lax
 
@@ -135,7 +140,11 @@ def worker_step(gait: str, mode: str) -> dict:
     branch_free = mode == "lock step, branch-free"
     one = repeated_steps(options, branch_free, STEP_REPEATS)
 
-    f = jax.jit((lambda *a: lax.map(one, a)) if mode == "one at a time" else (lambda *a: jax.vmap(one)(a)))
+    def grouped(*a):
+        groups = jax.tree_util.tree_map(lambda x: x.reshape((STEP_BATCH // width, width) + x.shape[1:]), a)
+        return lax.map(lambda g: jax.vmap(one)(g), groups)
+
+    f = jax.jit((lambda *a: lax.map(one, a)) if mode == "one at a time" else grouped)
     t0 = time.perf_counter()
     f = f.lower(st, P, lay, prox).compile()
     compile_s = time.perf_counter() - t0
@@ -161,7 +170,8 @@ def worker_step(gait: str, mode: str) -> dict:
         jax.block_until_ready(f(st, P, lay, prox))
         times.append(time.perf_counter() - t0)
     per = [1e6 * t / STEP_BATCH / STEP_REPEATS for t in times]
-    return {"mode": mode, "median_us": float(np.median(per)), "min_us": min(per), "max_us": max(per),
+    label = mode if mode == "one at a time" else mode.replace("lock step", f"lock step {width}")
+    return {"mode": label, "median_us": float(np.median(per)), "min_us": min(per), "max_us": max(per),
             "compile_s": compile_s, "mflop": flops / 1e6}
 
 
@@ -181,7 +191,7 @@ def main(argv=None) -> int:
         if kind == "throughput":
             result = worker_throughput(rest[0], rest[1], [int(b) for b in rest[2].split(",")])
         else:
-            result = worker_step(rest[0], rest[1])
+            result = worker_step(rest[0], rest[1], int(rest[2]))
         print(json.dumps(result))
         return 0
 
@@ -196,9 +206,10 @@ def main(argv=None) -> int:
         print(f"[batched] {args.gait} {mode} {todo}", file=sys.stderr, flush=True)
         rows += _run_worker(["throughput", args.gait, mode, ",".join(map(str, todo))])
     steps = []
-    for mode in ("one at a time", "lock step, branched", "lock step, branch-free"):
-        print(f"[batched] step cost: {mode}", file=sys.stderr, flush=True)
-        steps.append(_run_worker(["step", args.gait, mode]))
+    for mode, width in (("one at a time", 1), ("lock step, branched", STEP_BATCH),
+                        ("lock step, branch-free", STEP_BATCH), ("lock step, branch-free", QUEUE_SLOTS)):
+        print(f"[batched] step cost: {mode}, width {width}", file=sys.stderr, flush=True)
+        steps.append(_run_worker(["step", args.gait, mode, str(width)]))
 
     by = {(r["mode"], r["batch"]): r for r in rows}
     table = ["| batch | mode | compile s | solves/s (median) | min–max | mean iterations | slowest member | "
@@ -228,7 +239,8 @@ def main(argv=None) -> int:
              "over `lax.map`'s on the same problems, and how far the objectives are from its.", "",
              *table, "",
              f"Cost of one iteration per member ({STEP_BATCH} different problems at their starting point, each "
-             f"iteration repeated {STEP_REPEATS} times, this process pinned to one core; XLA's operation count of one "
+             f"iteration repeated {STEP_REPEATS} times, the given number in lock step at a time, this process pinned "
+             "to one core; XLA's operation count of one "
              "bare iteration as lowered (a `while_loop` body, the branched line search's, counted once), per "
              "member; compile: `lower(...).compile()`):", "", *step_table]
     _machine.write_section(ROOT / "benchmarks" / "RESULTS.md", "batched", "\n".join(lines))

@@ -17,8 +17,11 @@ from jax import lax
 
 __all__ = ["QUEUE_SLOTS", "Queue", "batch_chunk", "map_batch", "select_members"]
 
-#: Members iterated in lock step by ``chunk="queue"`` (:mod:`jaxmpc._compaction`).
-QUEUE_SLOTS = 64
+#: Members iterated in lock step by ``chunk="queue"`` (:mod:`jaxmpc._compaction`).  On the CPU a
+#: lock-step iteration costs less per member at a few members than at 64, whose (64, n, n)
+#: intermediates leave the caches (``benchmarks/batched.py``: the iteration per member at this
+#: width and at 64; the queue's throughput).
+QUEUE_SLOTS = 8
 
 
 class Queue(NamedTuple):

@@ -326,8 +326,16 @@ def derivatives(z, lam, problem, lay) -> Derivatives:
     Xs = X[:-1]
     A, B = stage_jacobians(Xs, V, data, problem)
     # B_i's force columns at the slots (S, 12, 3) and foothold columns (S, 12, 2), per newton and metre.
-    B_f = jnp.einsum("st,sj,tajb->sab", to_stage, to_foot, B[:, :, :12].reshape(T, 12, 4, 3))
-    B_p = jnp.einsum("st,sj,tajc->sac", to_stage, to_foot, B[:, :, 12:].reshape(T, 12, 4, 2))
+    # Per-slot values of per-(stage, foot) arrays (T, 4, ...): one product with the one-hot of each
+    # slot's pair (S, 4T) instead of two contractions.
+    to_pair = (((lay.slot_stage * 4 + lay.slot_foot)[:, None] == jnp.arange(4 * T)[None, :])
+               & lay.slot_valid[:, None]).astype(dtype)
+
+    def at_slot(a):
+        return (to_pair @ a.reshape(4 * T, -1)).reshape((S,) + a.shape[2:])
+
+    B_f = at_slot(jnp.swapaxes(B[:, :, :12].reshape(T, 12, 4, 3), 1, 2))
+    B_p = at_slot(jnp.swapaxes(B[:, :, 12:].reshape(T, 12, 4, 2), 1, 2))
     hold = lay.hold_index[lay.slot_stage, lay.slot_foot]
     of_stage = ((jnp.arange(T)[:, None] == lay.slot_stage[None, :]) & lay.slot_valid[None, :]).astype(dtype)
     of_hold = ((jnp.arange(P)[:, None] == hold[None, :]) & lay.slot_valid[None, :]).astype(dtype)
@@ -342,7 +350,6 @@ def derivatives(z, lam, problem, lay) -> Derivatives:
 
     # Per-slot quantities in the paper's variables.
     U = U.reshape(T, 4, 2, 3)
-    at_slot = lambda a: jnp.einsum("st,sj,tj...->s...", to_stage, to_foot, a)  # noqa: E731
     slots = _Slots(to_stage=to_stage, to_foot=to_foot, to_hold=to_hold, of_stage=of_stage, of_hold=of_hold,
                    valid=valid, active=to_stage @ data.active,
                    r=at_slot(U[:, :, 0]), f=at_slot(U[:, :, 1]), uref=at_slot(problem.uref.reshape(T, 4, 2, 3)),

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from jaxmpc._batching import Queue, batch_chunk, map_batch
+from jaxmpc._batching import QUEUE_SLOTS, Queue, batch_chunk, map_batch
 from jaxmpc._implicit import converged, solve_implicit, solve_implicit_queue
 from jaxmpc._interior_point import run
 from jaxmpc._layout import encode, layout, required_sizes
@@ -50,7 +50,7 @@ def solve(problem: Problem, options: SolverOptions = SolverOptions(), init: Gues
 
 
 def solve_batch(problem: Problem, options: SolverOptions = SolverOptions(), init: Guess | None = None, *,
-                slots: int = 64, active=None) -> Solution:
+                slots: int = QUEUE_SLOTS, active=None) -> Solution:
     """Solve a batch of problems (leading axis of every leaf), ``slots`` at a time refilled as members converge.
 
     Pure JAX like :func:`solve` (jit with ``options`` and ``slots`` static);
@@ -166,8 +166,8 @@ def solve_problem(problem: Problem, options: SolverOptions | None = None, init: 
         options: :class:`SolverOptions`.
         init: optional :class:`Guess` (with the same batch axes).
         chunk: batch members solved in lock step (vmapped); chunks run in
-            sequence.  ``None`` vmaps the whole batch; ``"queue"``: 64 in lock
-            step, refilled as they converge (:func:`solve_batch`); ``"auto"``
+            sequence.  ``None`` vmaps the whole batch; ``"queue"``: a few
+            (``QUEUE_SLOTS``) in lock step, refilled as they converge (:func:`solve_batch`); ``"auto"``
             (default) picks per backend (:func:`batch_chunk`).  Results do not
             depend on it.
 
