@@ -4,8 +4,10 @@
 
 ``transposed_product`` (``aᵀ b`` with ``aᵀ`` copied first, for the
 Gauss–Newton, torque-curvature and barrier products) against ``a.T @ b``; and
-``lapack_cholesky`` (LAPACK on the transposed matrix, from its upper triangle) against
-``jnp.linalg.cholesky`` (which symmetrises its input first).  The
+``lapack_cholesky`` (LAPACK on the transposed, symmetric matrix, so that its
+column-major operand is the row-major matrix) against ``jnp.linalg.cholesky``
+(which symmetrises its input first) and against LAPACK on the matrix itself
+(XLA then writes the fusions that form it column-major).  The
 interior-point iteration (``step``) of 64 different problems at their case-D
 starting point, repeated 5 times per member, this process pinned to one core,
 float64: one problem at a time (the branched iteration, ``lax.map``) and 64 in
@@ -56,6 +58,8 @@ def main(argv=None) -> int:
         "shipped": shipped,
         "`a.T @ b` for the products": (lambda a, b: a.T @ b, shipped[1]),
         "`jnp.linalg.cholesky` (symmetrising)": (shipped[0], jnp.linalg.cholesky),
+        "LAPACK on M itself (column-major upstream)": (shipped[0],
+                                                       lambda M: lax.linalg.cholesky(M, symmetrize_input=False)),
         "both as before": (lambda a, b: a.T @ b, jnp.linalg.cholesky),
     }
     modes = {"one at a time (branched, `lax.map`)": False, f"lock step {BATCH} (branch-free, `vmap`)": True}
