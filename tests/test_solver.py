@@ -285,13 +285,16 @@ def test_solve_problem_results_do_not_depend_on_chunk(chunked):
 
 
 def test_solve_problem_hands_a_queue_to_solve_batch(six):
-    """``chunk="queue"`` is the queue at 64 slots, or the whole batch when it is smaller, and
-    ``solve_problem`` then runs ``solve_batch``: the same program as the queue tests' (compared
-    as traced, not compiled again)."""
+    """``chunk="queue"`` is the queue at ``QUEUE_SLOTS`` slots (``solve_batch``'s default too), or the
+    whole batch when it is smaller, and ``solve_problem`` then runs ``solve_batch``: the same program
+    as the queue tests' (compared as traced, not compiled again)."""
+    import inspect
+
     from jaxmpc import _solver
 
-    assert _batching.batch_chunk("queue", 1000) == _batching.Queue(64)
-    assert _batching.batch_chunk("queue", 6) == _batching.Queue(6)
+    assert _batching.batch_chunk("queue", 1000) == _batching.Queue(_batching.QUEUE_SLOTS)
+    assert inspect.signature(jaxmpc.solve_batch).parameters["slots"].default == _batching.QUEUE_SLOTS
+    assert _batching.batch_chunk("queue", _batching.QUEUE_SLOTS - 2) == _batching.Queue(_batching.QUEUE_SLOTS - 2)
     problems, guesses = six
     batch, init = stack(problems), stack(guesses)
     dispatched = jax.make_jaxpr(lambda p, i: _solver._solve_batch(p, i, CAPPED, _batching.Queue(2)))(batch, init)
