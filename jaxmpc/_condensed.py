@@ -13,6 +13,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 
 from jaxmpc import _linalg
 from jaxmpc._gaits import node_times
@@ -112,7 +113,7 @@ class _Slots(NamedTuple):
     to_stage: jnp.ndarray  # (S, T) one-hot stage of each slot (zero rows for padding)
     to_foot: jnp.ndarray  # (S, 4) one-hot foot
     to_hold: jnp.ndarray  # (S, P) one-hot foothold
-    # The transposes, built as such: sums over slots are then plain (T, S) @ (S, ·) products;
+    # The transposes, copied once: sums over slots are then plain (T, S) @ (S, ·) products;
     # written ``to_stage.T @ x`` they contract the leading axis of both operands, which XLA's
     # CPU backend runs through a slow generic kernel (see _linalg.transposed_product).
     of_stage: jnp.ndarray  # (T, S) the slots of each stage
@@ -234,8 +235,8 @@ def _gauss_newton(sens: _Sensitivities, Zs_p, slots: _Slots, lever_weight, data:
     H_gn = _linalg.transposed_product(jnp.einsum("cts,csn->ctn", w_c[3:], dv_rot).reshape(3 * T, n),
                                       dv_rot.reshape(3 * T, n))
     # Translation: (δ_s w_c δ_r) on the (s, c), (r, c) force entries, δ = dv_lin's columns.
-    lin_slots = slots.to_stage * sens.dv_lin.T  # (S, T)
-    tw = (lin_slots @ jnp.swapaxes(w_c[:3], 0, 1).reshape(T, 3 * T)).reshape(3 * S, T) @ sens.dv_lin  # (S·3, S)
+    tw = _linalg.transposed_product(sens.dv_lin, jnp.swapaxes(w_c[:3], 0, 1).reshape(T, 3 * T))
+    tw = tw.reshape(3 * S, T) @ sens.dv_lin  # (S·3, S)
     H_lin = (tw.reshape(S, 3, S)[..., None] * jnp.eye(3, dtype=dtype)[None, :, None, :]).reshape(3 * S, 3 * S)
     H_gn = H_gn + jnp.pad(H_lin, ((0, n - 3 * S), (0, n - 3 * S)))
     # E_footᵀ W_r (−∂p̂): the foothold–state cross terms.
@@ -336,9 +337,7 @@ def derivatives(z, lam, problem, lay) -> Derivatives:
 
     B_f = at_slot(jnp.swapaxes(B[:, :, :12].reshape(T, 12, 4, 3), 1, 2))
     B_p = at_slot(jnp.swapaxes(B[:, :, 12:].reshape(T, 12, 4, 2), 1, 2))
-    hold = lay.hold_index[lay.slot_stage, lay.slot_foot]
-    of_stage = ((jnp.arange(T)[:, None] == lay.slot_stage[None, :]) & lay.slot_valid[None, :]).astype(dtype)
-    of_hold = ((jnp.arange(P)[:, None] == hold[None, :]) & lay.slot_valid[None, :]).astype(dtype)
+    of_stage, of_hold = (lax.optimization_barrier(a.T) for a in (to_stage, to_hold))
     # The rate increments (rows 6–11 of B_i E_i; the position rows follow from them): the linear
     # ones are Δt/m per newton of a slot's own force, along its axis (B's rows 6–8), the angular
     # ones (rows 9–11) the torque's.
