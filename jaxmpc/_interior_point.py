@@ -238,8 +238,10 @@ _GRADIENT_SCALE = 100.0
 
 
 def _max_step(v, dv):
+    """The longest step ≤ 1 along ``dv`` that keeps ``v`` > 0 (per row of a stack: one reduction for both of
+    a direction's step lengths)."""
     ratio = jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
-    return jnp.minimum(1.0, jnp.min(ratio))
+    return jnp.minimum(1.0, jnp.min(ratio, axis=-1))
 
 
 def predictor_corrector(newton, s, lam, con_mask, rows, mu, mu_floor, step_fraction) -> Direction:
@@ -253,13 +255,13 @@ def predictor_corrector(newton, s, lam, con_mask, rows, mu, mu_floor, step_fract
     solution steps approach 1.
     """
     dz_a, ds_a, dl_a = newton(s * lam)
-    ap, ad = _max_step(s, ds_a), _max_step(lam, dl_a)
+    ap, ad = _max_step(jnp.stack([s, lam]), jnp.stack([ds_a, dl_a]))
     mu_aff = jnp.sum(jnp.where(con_mask, (s + ap * ds_a) * (lam + ad * dl_a), 0.0)) / rows
     sigma = jnp.clip((mu_aff / mu) ** 3, 0.0, 1.0)
     mu_t = jnp.maximum(sigma * mu, mu_floor)
     dz, ds, dl = newton(s * lam + ds_a * dl_a - mu_t)
     tau = jnp.maximum(step_fraction, 1.0 - mu)
-    ap, ad = jnp.minimum(tau * _max_step(s, ds), 1.0), jnp.minimum(tau * _max_step(lam, dl), 1.0)
+    ap, ad = jnp.minimum(tau * _max_step(jnp.stack([s, lam]), jnp.stack([ds, dl])), 1.0)
     return Direction(dz=dz, ds=ds, dl=dl, primal_step=ap, dual_step=ad, mu_target=mu_t)
 
 
@@ -267,7 +269,8 @@ def first_acceptable(acceptable, alphas, usable=True):
     """Index of the first of the step lengths ``alphas`` that ``acceptable`` takes (the last one if none is).
 
     Tried one at a time (a while loop: one problem at a time it stops at the
-    first acceptable one); ``usable=False`` tries none.
+    first acceptable one), the first one outside the loop; ``usable=False``
+    takes the first.
     """
     def untried(c):
         return usable & ~c[1] & (c[0] < alphas.shape[0] - 1)
@@ -275,10 +278,12 @@ def first_acceptable(acceptable, alphas, usable=True):
     def next_candidate(c):
         return c[0] + 1, acceptable(alphas[c[0] + 1])
 
-    # From index −1, so that the first candidate is tried inside the loop: the trial
-    # point's evaluation is traced once, not twice.
-    k, _ = lax.while_loop(untried, next_candidate, (jnp.full((), -1, jnp.int32), jnp.asarray(False)))
-    return jnp.maximum(k, 0)
+    def search(_):
+        return lax.while_loop(untried, next_candidate, (jnp.zeros((), jnp.int32), jnp.asarray(False)))[0]
+
+    # The first candidate outside the loop, the loop only where it is refused: near a solution
+    # the full step is taken, and a while loop costs more than its one trial.
+    return lax.cond(usable & ~acceptable(alphas[0]), search, lambda _: jnp.zeros((), jnp.int32), None)
 
 
 def by_row_kind(friction, reach, slots: int, dtype):
@@ -324,19 +329,22 @@ def measures(der: Derivatives, products, lam, state: State, problem: Problem, la
     z = state.z
     m = jnp.maximum(jnp.sum(con_mask), 1)
     grad_f = der.grad_l - der.jac_g.T @ lam
-    start_gradient = jnp.where(state.k == 0, jnp.max(jnp.abs(grad_f)) / _GRADIENT_SCALE, state.start_gradient)
-    scale = jnp.maximum(jnp.maximum(1.0, jnp.max(jnp.abs(grad_f))), start_gradient)
+    fs = force_scale(problem)
+    S = lay.slot_stage.shape[0]
+    viol_rows = jnp.where(con_mask, jnp.maximum(der.g, 0.0) * row_units(fs, S), 0.0)
+    # The three maxima in one reduction (rows padded with zeros: all three are of non-negative entries).
+    width = max(z.shape[0], viol_rows.shape[0])
+    pad = lambda v: jnp.pad(v, (0, width - v.shape[0]))  # noqa: E731
+    grad_f_max, grad_l_max, viol = jnp.max(jnp.stack([pad(jnp.abs(grad_f)), pad(jnp.abs(der.grad_l)), pad(viol_rows)]),
+                                           axis=-1)
+    start_gradient = jnp.where(state.k == 0, grad_f_max / _GRADIENT_SCALE, state.start_gradient)
+    scale = jnp.maximum(jnp.maximum(1.0, grad_f_max), start_gradient)
     if jnp.finfo(z.dtype).nmant < 52:
         # In low precision ∇L carries the round-off of the terms it sums: the
         # condensed cost gradient (of the size of the cost per unit of z) and
         # J_gᵀλ, which cancel at a solution.  Scale by them, not by their sum.
         scale = jnp.maximum(scale, jnp.maximum(jnp.abs(der.f), jnp.max(jnp.abs(der.jac_g.T @ lam))))
-    stat = jnp.max(jnp.abs(der.grad_l)) / scale
-    # Violation in SI units: friction rows are in units of f_s.
-    fs = force_scale(problem)
-    S = lay.slot_stage.shape[0]
-    viol_rows = jnp.maximum(der.g, 0.0) * row_units(fs, S)
-    viol = jnp.max(jnp.where(con_mask, viol_rows, 0.0))
+    stat = grad_l_max / scale
     mu = jnp.sum(jnp.where(con_mask, products, 0.0)) / m
     tol_v, tol_s, tol_c = options.tolerances(z.dtype)
     converged = (viol <= tol_v) & (stat <= tol_s) & (mu <= tol_c)
@@ -381,22 +389,25 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
     # the candidate steps that reduces θ, or — once nearly feasible — passes an Armijo
     # test on ψ.  An ℓ1 merit with its penalty above the (large) reach multipliers
     # rejected good Newton steps near active reach constraints (Maratos effect).
-    theta0 = jnp.sum(jnp.where(con_mask, jnp.abs(r_p), 0.0))
-    feasible = theta0 <= _THETA_MIN
+    def theta_and_log_slacks(gg, ss):
+        """``(θ, Σ log s)`` over the real rows, in one reduction."""
+        rows = jnp.stack([jnp.abs(gg + ss), jnp.log(jnp.where(con_mask, ss, 1.0))])
+        return jnp.sum(jnp.where(con_mask, rows, 0.0), axis=-1)
 
-    def log_slacks(ss):
-        return jnp.sum(jnp.where(con_mask, jnp.log(jnp.where(con_mask, ss, 1.0)), 0.0))
+    theta0, log_s = theta_and_log_slacks(der.g, s)
+    feasible = theta0 <= _THETA_MIN
+    grad_f = der.grad_l - der.jac_g.T @ lam  # (measures computes the same)
 
     def acceptance(d: Direction):
         dz, ds, ap, mu_t = d.dz, d.ds, d.primal_step, d.mu_target
-        psi0 = der.f - mu_t * log_slacks(s)
-        slope = (der.grad_l - der.jac_g.T @ lam) @ dz - mu_t * jnp.sum(jnp.where(con_mask, ds / s, 0.0))
+        psi0 = der.f - mu_t * log_s
+        slope = grad_f @ dz - mu_t * jnp.sum(jnp.where(con_mask, ds / s, 0.0))
 
         def acceptable(a):
             cost, gg = cost_and_constraints(z + a * dz, problem, lay)
             ss = jnp.where(con_mask, s + a * ds, 1.0)
-            theta_a = jnp.sum(jnp.where(con_mask, jnp.abs(gg + ss), 0.0))
-            psi_a = cost - mu_t * log_slacks(ss)
+            theta_a, log_ss = theta_and_log_slacks(gg, ss)
+            psi_a = cost - mu_t * log_ss
             # Round-off slack (IPOPT does the same): at a solution the predicted decrease is below
             # the round-off of ψ, and an exact test would cut good Newton steps there.
             armijo = (psi_a <= psi0 + _ARMIJO * a * jnp.minimum(slope, 0.0)
@@ -421,7 +432,7 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
         # One LAPACK call for the three matrices, and solves that depend on it and on each other:
         # the one-batched-call-in-flight rule under which LAPACK does not deadlock (jaxmpc._linalg).
         trio = _linalg.stacked_factor(jnp.stack([mats.exact(), mats.blend(_ENDGAME_THETA), mats.gauss_newton()]))
-        ok = jnp.all(jnp.isfinite(trio.L), axis=(-2, -1))
+        ok = _linalg.factorised(trio)
         exact_ok = ok[0]
         late = ~exact_ok & near_end & ok[1]  # the branched fallback's choice
         pair = jax.tree_util.tree_map(lambda a: jnp.stack([a[0], jnp.where(late, a[1], a[2])]), trio)
@@ -440,7 +451,7 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
     else:
         mats = newton_matrices(der, s, lam, var_mask, prox)
         f_exact = _linalg.factor(mats.exact())
-        exact_ok = jnp.all(jnp.isfinite(f_exact.L))
+        exact_ok = _linalg.factorised(f_exact)
 
         def along(factor):
             def search(_):
@@ -460,7 +471,10 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
         # the damped Gauss–Newton direction is taken where its accepted step is longer.
         # Real branches when solved one at a time; under vmap both sides of each run, so
         # each direction is computed once.
-        d_exact, k_exact = lax.cond(exact_ok, along(lambda: f_exact), skipped, None)
+        # The iteration that finds the iterate converged (or the cap reached) only measures:
+        # advance keeps the iterate, so it computes no direction.
+        last = meas.converged | (state.k >= max_iter)
+        d_exact, k_exact = lax.cond(exact_ok & ~last, along(lambda: f_exact), skipped, None)
         good = _exact_is_good(exact_ok, d_exact, k_exact)
         # In the end game the fallback is the blend of NewtonMatrices where it factorises.
         end_game = ~exact_ok & near_end
@@ -471,11 +485,11 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
 
             def blended(_):
                 f_blend = _linalg.factor(mats.blend(_ENDGAME_THETA))
-                return lax.cond(jnp.all(jnp.isfinite(f_blend.L)), lambda _: f_blend, gauss_newton, None)
+                return lax.cond(_linalg.factorised(f_blend), lambda _: f_blend, gauss_newton, None)
 
             return lax.cond(end_game, blended, gauss_newton, None)
 
-        d_gn, k_gn = lax.cond(good, skipped, along(fallback), None)
+        d_gn, k_gn = lax.cond(good | last, skipped, along(fallback), None)
         d, k_ls, exact = _choose(exact_ok, good, d_exact, k_exact, d_gn, k_gn)
     dz, ds, dl, ap, ad = d.dz, d.ds, d.dl, d.primal_step, d.dual_step
     ap = ap * _BACKTRACK ** k_ls.astype(z.dtype)
@@ -496,7 +510,8 @@ def advance(state: State, meas: Measures, z_new, s_new, lam_new, max_iter: int) 
     finite; once done, nothing changes (under ``vmap`` every member freezes on
     its own).
     """
-    finite = jnp.all(jnp.isfinite(z_new)) & jnp.all(jnp.isfinite(s_new)) & jnp.all(jnp.isfinite(lam_new))
+    # One reduction: the sum is finite exactly when every entry is (an iterate is far from overflow).
+    finite = jnp.isfinite(jnp.sum(jnp.concatenate([z_new, s_new, lam_new])))
     stop = meas.converged | (state.k >= max_iter) | ~finite
     move = ~state.done & ~stop
     status = jnp.where(meas.converged, Status.SUCCESS, jnp.where(~finite, Status.NONFINITE, Status.MAX_ITERATIONS))

@@ -39,8 +39,8 @@ import jax.numpy as jnp
 from jax import lax
 from jax.custom_batching import custom_vmap
 
-__all__ = ["CholeskyFactor", "cholesky", "cho_solve", "factor", "lapack_cholesky", "solve", "stacked_factor",
-           "stacked_solve", "transposed_product"]
+__all__ = ["CholeskyFactor", "cholesky", "cho_solve", "factor", "factorised", "lapack_cho_solve", "lapack_cholesky",
+           "solve", "stacked_factor", "stacked_solve", "transposed_product"]
 
 _BLOCK = 8
 
@@ -145,6 +145,30 @@ def lapack_cholesky(M):
     return lax.linalg.cholesky(jnp.swapaxes(M, -1, -2), symmetrize_input=False)
 
 
+def factorised(fac: CholeskyFactor):
+    """Whether the factorisation succeeded (per matrix of a stack): the factor's last diagonal entry is finite.
+
+    Where M is not positive definite LAPACK's factor is NaN throughout, and the
+    blocked one from the failing pivot on, which every later diagonal entry
+    depends on.  One element, not a reduction over the matrix (an iteration
+    runs several of these checks).
+    """
+    return jnp.isfinite(fac.L[..., -1, -1])
+
+
+def lapack_cho_solve(L, rhs):
+    """Solve ``L Lᵀ x = rhs`` (``rhs`` (..., n)) with LAPACK's triangular solves, given the factor L.
+
+    The solves take ``U = Lᵀ`` (``L y = rhs`` as ``Uᵀ y = rhs``, then ``U x =
+    y``): LAPACK reads its operand column-major, and the column-major U is L's
+    own row-major storage, so XLA copies nothing (``jax.scipy.linalg.cho_solve``
+    on L first copies it to column-major, once per direction).
+    """
+    U = jnp.swapaxes(L, -1, -2)
+    y = lax.linalg.triangular_solve(U, rhs[..., None], left_side=True, lower=False, transpose_a=True)
+    return lax.linalg.triangular_solve(U, y, left_side=True, lower=False)[..., 0]
+
+
 def _lapack_factor(M, block: int = _BLOCK) -> CholeskyFactor:
     n = M.shape[0]
     nb = -(-n // block)
@@ -179,7 +203,7 @@ def stacked_factor(M) -> CholeskyFactor:
 def stacked_solve(fac: CholeskyFactor, rhs):
     """Solve ``M x = rhs`` (n,) with a factor of :func:`stacked_factor` (the same rule)."""
     if fac.inv_diag.shape[-1] == 0:
-        return jax.scipy.linalg.cho_solve((fac.L, True), rhs)
+        return lapack_cho_solve(fac.L, rhs)
     return cho_solve(fac, rhs)
 
 
@@ -199,7 +223,7 @@ def _factor_vmap(axis_size, in_batched, M):
 @custom_vmap
 def solve(fac: CholeskyFactor, rhs):
     """Solve ``M x = rhs`` with :func:`factor`'s result: LAPACK alone, blocked under vmap."""
-    return jax.scipy.linalg.cho_solve((fac.L, True), rhs)
+    return lapack_cho_solve(fac.L, rhs)
 
 
 @solve.def_vmap
