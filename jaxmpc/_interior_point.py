@@ -164,7 +164,7 @@ def _factor_differentiable(mats: NewtonMatrices, dtype, end_game):
     matrix is factorised once.
     """
     def factorises(theta):
-        return jnp.all(jnp.isfinite(_linalg.cholesky(lax.stop_gradient(mats.blend(theta))).L))
+        return _linalg.factorised(_linalg.cholesky(lax.stop_gradient(mats.blend(theta))))
 
     late = end_game & factorises(_ENDGAME_THETA)
     theta = jnp.where(factorises(1.0), 1.0, jnp.where(late, _ENDGAME_THETA, 0.0)).astype(dtype)
@@ -320,6 +320,7 @@ class Measures(NamedTuple):
     start_gradient: jnp.ndarray  # () ‖∇f‖∞ at the start / _GRADIENT_SCALE
     rows: jnp.ndarray  # () number of real constraint rows (at least 1)
     scale: jnp.ndarray  # () the stationarity's scale
+    grad_f: jnp.ndarray  # (n,) ∇f = ∇_z L − J_gᵀ λ
 
 
 def measures(der: Derivatives, products, lam, state: State, problem: Problem, lay: Layout,
@@ -349,7 +350,7 @@ def measures(der: Derivatives, products, lam, state: State, problem: Problem, la
     tol_v, tol_s, tol_c = options.tolerances(z.dtype)
     converged = (viol <= tol_v) & (stat <= tol_s) & (mu <= tol_c)
     return Measures(stationarity=stat, violation=viol, complementarity=mu, converged=converged,
-                    start_gradient=start_gradient, rows=m, scale=scale)
+                    start_gradient=start_gradient, rows=m, scale=scale, grad_f=grad_f)
 
 
 def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, max_iter: int, prox,
@@ -396,12 +397,11 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
 
     theta0, log_s = theta_and_log_slacks(der.g, s)
     feasible = theta0 <= _THETA_MIN
-    grad_f = der.grad_l - der.jac_g.T @ lam  # (measures computes the same)
 
     def acceptance(d: Direction):
         dz, ds, ap, mu_t = d.dz, d.ds, d.primal_step, d.mu_target
         psi0 = der.f - mu_t * log_s
-        slope = grad_f @ dz - mu_t * jnp.sum(jnp.where(con_mask, ds / s, 0.0))
+        slope = meas.grad_f @ dz - mu_t * jnp.sum(jnp.where(con_mask, ds / s, 0.0))
 
         def acceptable(a):
             cost, gg = cost_and_constraints(z + a * dz, problem, lay)

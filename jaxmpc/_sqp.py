@@ -160,7 +160,7 @@ def _sqp_step(state: State, problem: Problem, lay: Layout, options: SolverOption
     var_mask, con_mask = masks(lay)
     der, meas = _measured(state, problem, lay, options)
     hess, exact = _hessian(der, var_mask, prox)
-    qp = QuadraticProgram(hess=hess, grad=der.grad_l - der.jac_g.T @ lam, g=der.g, jac=der.jac_g)
+    qp = QuadraticProgram(hess=hess, grad=meas.grad_f, g=der.g, jac=der.jac_g)
     floor = jnp.where(state.k == 0, 0.0, _QP_WARM_FLOOR)  # the first program starts from run's central point
     s0 = jnp.where(con_mask, jnp.maximum(s, floor), 1.0)
     lam0 = jnp.where(con_mask, jnp.maximum(lam, floor), 0.0)
