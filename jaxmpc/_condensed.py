@@ -284,10 +284,12 @@ def _torque_curvature(costate, Xs, sens: _Sensitivities, Zs_v, Zs_psi, G, slots:
 def _friction_jacobian(problem: Problem, lay: Layout, n: int, dtype):
     """``∂(24)/∂z`` (4S, n): one (4, 3) block per slot on its own forces (linear, so constant)."""
     S = lay.slot_stage.shape[0]
-    mu_f = problem.mu
-    one = jnp.ones_like(mu_f)
-    blk = jnp.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, -1.0, 0.0]], dtype)
-    blk = blk.at[:, 2].set(-mu_f * one)  # (4, 3): rows of (24) for one slot
+    # (4, 3): rows of (24) for one slot, ±f_x, ±f_y − μ f_z.  Built from iotas, not an array literal: the
+    # interior point's iteration is traced inside a custom_vmap (jaxmpc._interior_point._iteration), which
+    # takes no captured array constants (a vmapped lax.cond around the solve would batch them).
+    row, col = (lax.broadcasted_iota(jnp.int32, (4, 3), axis) for axis in (0, 1))
+    blk = jnp.where(col == row // 2, jnp.where(row % 2 == 0, 1.0, -1.0), 0.0).astype(dtype)
+    blk = jnp.where(col == 2, -problem.mu, blk)
     blocks = jnp.where(lay.slot_valid[:, None, None], blk[None], 0.0)  # (S, 4, 3)
     jac_fric = jnp.einsum("sab,st->satb", blocks, jnp.eye(S, dtype=dtype)).reshape(4 * S, 3 * S)
     return jnp.concatenate([jac_fric, jnp.zeros((4 * S, n - 3 * S), dtype)], axis=1)

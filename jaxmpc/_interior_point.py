@@ -19,7 +19,9 @@ solution, where the costate-weighted dynamics curvature is not small
 
 **Batching.**  The loop is a ``lax.while_loop`` bounded by ``max_iterations``
 whose updates are masked by a per-problem ``done`` flag: under ``vmap`` every
-member stops changing once converged.  ``unrolled=True`` uses a fixed-length
+member stops changing once converged, and the iteration is the branch-free
+one (:func:`step`'s ``branch_free``; dispatched by ``custom_vmap``, so one
+problem alone keeps the branched one).  ``unrolled=True`` uses a fixed-length
 ``lax.scan`` instead, which reverse-mode differentiates through the
 iterations (for checking the implicit gradients).
 """
@@ -31,6 +33,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 from jax import lax
+from jax.custom_batching import custom_vmap
 
 from jaxmpc import _linalg
 from jaxmpc._condensed import Derivatives, derivatives
@@ -565,4 +568,29 @@ def run(z0, problem, lay, options: SolverOptions, lam0=None) -> State:
 
         state, _ = lax.scan(body, state, None, length=max_iter + 1)
         return state
-    return lax.while_loop(lambda st: ~st.done, lambda st: step(st, problem, lay, options, max_iter, prox), state)
+    iteration = _iteration(options, max_iter)
+    return lax.while_loop(lambda st: ~st.done, lambda st: iteration(st, problem, lay, prox), state)
+
+
+def _iteration(options: SolverOptions, max_iter: int):
+    """:func:`step` as ``(state, problem, lay, prox) → state``: branched for one problem, branch-free under vmap.
+
+    Vmapped, a member-dependent ``lax.cond`` runs both of its branches for
+    every member and selects, so the branched iteration would do the work of
+    both and compile both; the branch-free one computes the same iterate with
+    one fixed set of operations (``benchmarks/batched.py``: its cost per
+    member and its compile time against the branched one's in lock step).
+    """
+    @custom_vmap
+    def iteration(state, problem, lay, prox):
+        return step(state, problem, lay, options, max_iter, prox)
+
+    @iteration.def_vmap
+    def _batched(axis_size, in_batched, *args):
+        # Members share what is not batched (a problem's constant fields): broadcast it to every member.
+        args = jax.tree_util.tree_map(lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)),
+                                      args, tuple(in_batched))
+        out = jax.vmap(lambda st, p, ll, x: step(st, p, ll, options, max_iter, x, branch_free=True))(*args)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return iteration
