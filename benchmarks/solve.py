@@ -501,6 +501,14 @@ def sec_latency(sz: Sizes, gait: str, N: int, K: int) -> dict:
         cold.append(dict(solution_row(out, p), time_s=t))
         sols.append(out)
         prog.step()
+    # The same cold solves again, each call as soon as the last returns (the rows are checked after
+    # all of them): no other work between calls, as a loop of single solves runs.
+    times, outs = [], []
+    for p, g in zip(problems, inits):
+        t, out = timed_solve(p, options, g)
+        times.append(t)
+        outs.append(out)
+    back_to_back = [dict(solution_row(out, p), time_s=t) for out, p, t in zip(outs, problems, times)]
     warm, cold_sim = [], []
     prog = Progress(f"latency {label} warm", len(problems))
     for out, ps in zip(sols, similar):
@@ -511,7 +519,8 @@ def sec_latency(sz: Sizes, gait: str, N: int, K: int) -> dict:
         prog.step()
     data = {"label": label, "gait": gait, "N": N, "K": K, "T": N * K, "n": len(problems),
             "slots": options.max_slots, "footholds": options.max_footholds, "compile_s": compile_s,
-            "flops_body": flops, "threads": thread_count(), "cold": cold, "warm": warm, "cold_similar": cold_sim}
+            "flops_body": flops, "threads": thread_count(), "cold": cold, "warm": warm, "cold_similar": cold_sim,
+            "back_to_back": back_to_back}
     parts = {"a": _latency_md(data)}
     # (d) peers on the same problems
     try:
@@ -523,8 +532,12 @@ def sec_latency(sz: Sizes, gait: str, N: int, K: int) -> dict:
 
 def _latency_md(d: dict) -> str:
     rows = []
-    for name, runs in (("cold (case-D seed)", d["cold"]), ("cold, similar problems", d["cold_similar"]),
+    for name, runs in (("cold (case-D seed)", d["cold"]),
+                       ("cold, back to back (the same solves, no work between calls)", d.get("back_to_back", [])),
+                       ("cold, similar problems", d["cold_similar"]),
                        ("warm (previous solution of a similar problem)", d["warm"])):
+        if not runs:
+            continue
         t = stats([r["time_s"] for r in runs])
         it = stats([r["iterations"] for r in runs])
         conv = sum(r["converged"] for r in runs)
@@ -1291,7 +1304,11 @@ def build_report(results: dict, info: dict, quick: bool, sz: Sizes, started: str
     out.append("## (a) Single-solve latency (float64)\n\nOne problem per call of the jitted `solve`, each call a "
                "different problem; cold starts from the case-D seed (`seed_guess`: states at x_d, f_ref, r_ref). "
                "Warm: the similar problem (same gait/phase/command, measured state moved by up to 5 mm, 0.02 rad, "
-               "0.05 m/s, 0.05 rad/s) started from the previous problem's solution.\n\n")
+               "0.05 m/s, 0.05 rad/s) started from the previous problem's solution. Between two timed calls the "
+               "script checks the last solution (the external KKT check, milliseconds of other work), as a "
+               "controller does between solves; the back-to-back row times the same cold solves once more with "
+               "nothing between calls. The two differ by more than the solver's work: the same compiled program "
+               "runs slower when the call starts after other work than right after the last call.\n\n")
     out.append(parts("latency:", "a") + failures("latency:"))
     out.append("## (b) Batched throughput (float64)\n\nThree ways to run a batch through one compiled program: "
                "`lax.map` one member after another (each stops at its own iteration count; the default of "
