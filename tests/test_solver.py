@@ -110,12 +110,14 @@ def test_vmap_equals_single_solves(solve8, solve8_batch):
     status = np.asarray(batch.status)
     for k in range(VMAP_BATCH):
         single = solve8(problems[k])
-        # Normwise: ‖ΔU‖∞ / ‖U‖∞ (U mixes metres and ~80 N forces).  Measured max 1.4e-10 (one
-        # member of 64; the others ≤ 7e-12).
+        # Normwise: ‖ΔU‖∞ / ‖U‖∞ (U mixes metres and ~80 N forces).  Measured (the batch taking the
+        # branch-free iteration, one problem the branched one): max 9.6e-11 (one member of 64; the
+        # others ≤ 6.2e-12, median 1e-14).
         err = float(jnp.max(jnp.abs(batch.U[k] - single.U)) / jnp.max(jnp.abs(single.U)))
         assert err <= VMAP_TOL, (k, err)
         # Iteration counts may differ: a step-acceptance or Hessian-choice test that sits on
-        # its threshold can tip either way by round-off (measured 4 of 64 differ by 2–6).
+        # its threshold can tip either way by round-off (measured: none of these 64 now; 4 of 64,
+        # by 2–6, when the batch ran the branched iteration with the blocked Cholesky).
         assert int(batch.status[k]) == int(single.status)
     # These mix high speeds, yaw rates and ±0.3 rad tilts; the issue asks ≥ 99.5 % on the
     # full study (benchmarks/solve.py reports it).  Measured here: 64/64 or 63/64.
