@@ -4,6 +4,7 @@ import dataclasses
 import zlib
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -125,6 +126,27 @@ def test_vmap_equals_single_solves(solve8, solve8_batch):
     ok = status == 0
     assert float(jnp.max(batch.violation[ok])) <= 1e-6
     assert float(jnp.max(batch.stationarity[ok])) <= 1e-6
+
+
+def _primitives(jaxpr, out):
+    for eqn in jaxpr.eqns:
+        out.append((eqn.primitive.name, [v.aval.shape for v in eqn.invars]))
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            _primitives(sub, out)
+    return out
+
+
+def test_vmapped_solve_takes_the_branch_free_iteration():
+    """Under vmap the loop body is the branch-free iteration: its three Newton matrices in one stacked
+    LAPACK Cholesky per member (the branched one, vmapped, factorises with the blocked Cholesky)."""
+    p = jaxmpc.scenario_problem("trot", 1.0, seed=3)
+    n = 3 * T8.max_slots + 2 * T8.max_footholds
+    batch = stack([p, p])
+    single = _primitives(jax.make_jaxpr(lambda q: jaxmpc.solve(q, T8))(p).jaxpr, [])
+    batched = _primitives(jax.make_jaxpr(jax.vmap(lambda q: jaxmpc.solve(q, T8)))(batch).jaxpr, [])
+    assert ("cholesky", [(2, 3, n, n)]) in batched
+    assert not any(name == "cholesky" and shape[0][-3:] == (3, n, n) for name, shape in single)
+    assert ("cholesky", [(n, n)]) in single
 
 
 @pytest.mark.parametrize("gait", ["trot", "bound", "pace", "pronk", "rotary_gallop"])
