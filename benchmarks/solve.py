@@ -1307,8 +1307,9 @@ def build_report(results: dict, info: dict, quick: bool, sz: Sizes, started: str
                "0.05 m/s, 0.05 rad/s) started from the previous problem's solution. Between two timed calls the "
                "script checks the last solution (the external KKT check, milliseconds of other work), as a "
                "controller does between solves; the back-to-back row times the same cold solves once more with "
-               "nothing between calls. The two differ by more than the solver's work: the same compiled program "
-               "runs slower when the call starts after other work than right after the last call.\n\n")
+               "nothing between calls. Both rows run the same compiled program on the same problems with the same "
+               "iterations, so what separates them is not the solver's work but how the call starts: after other "
+               "work, or right after the last call.\n\n")
     out.append(parts("latency:", "a") + failures("latency:"))
     out.append("## (b) Batched throughput (float64)\n\nThree ways to run a batch through one compiled program: "
                "`lax.map` one member after another (each stops at its own iteration count; the default of "
