@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from jaxmpc._batching import select_members
-from jaxmpc._interior_point import State, initial_state, proximal_weights, step
+from jaxmpc._interior_point import State, initial_state, iteration, proximal_weights
 from jaxmpc._solver_types import SolverOptions
 
 __all__ = ["EVERY", "run_queue"]
@@ -80,11 +80,12 @@ def run_queue(z0, problem, lay, options: SolverOptions, slots: int, active=None,
     slot_state = _take(start, member(pos0))
     slot_state = slot_state._replace(done=slot_state.done | (pos0 >= n))
 
+    # Vmapped, the iteration is the branch-free one; a lone member (finish_one) takes the branched one.
+    body = iteration(options, max_iter)
+
     def iterate(_, carry):
         st, p, l, pr = carry
-        st = jax.vmap(lambda s, pp, ll, xx: step(s, pp, ll, options, max_iter, xx, branch_free=True))(
-            st, p, l, pr)
-        return st, p, l, pr
+        return jax.vmap(body)(st, p, l, pr), p, l, pr
 
     def one_round(carry):
         pos, st, res, nxt = carry
@@ -116,7 +117,7 @@ def run_queue(z0, problem, lay, options: SolverOptions, slots: int, active=None,
         st = _take(slot_state, j)
         idx = member(pos[j])
         p, ll, xx = _take(problem, idx), _take(lay, idx), _take(prox, idx)
-        st = lax.while_loop(lambda s: ~s.done, lambda s: step(s, p, ll, options, max_iter, xx), st)
+        st = lax.while_loop(lambda s: ~s.done, lambda s: body(s, p, ll, xx), st)
         return jax.tree_util.tree_map(lambda r, a: r.at[jnp.where(pos[j] < n, idx, n)].set(a, mode="drop"), res, st)
 
     return lax.fori_loop(0, width, finish_one, results)

@@ -285,7 +285,7 @@ def _friction_jacobian(problem: Problem, lay: Layout, n: int, dtype):
     """``∂(24)/∂z`` (4S, n): one (4, 3) block per slot on its own forces (linear, so constant)."""
     S = lay.slot_stage.shape[0]
     # (4, 3): rows of (24) for one slot, ±f_x, ±f_y − μ f_z.  Built from iotas, not an array literal: the
-    # interior point's iteration is traced inside a custom_vmap (jaxmpc._interior_point._iteration), which
+    # interior point's iteration is traced inside a custom_vmap (jaxmpc._interior_point.iteration), which
     # takes no captured array constants (a vmapped lax.cond around the solve would batch them).
     row, col = (lax.broadcasted_iota(jnp.int32, (4, 3), axis) for axis in (0, 1))
     blk = jnp.where(col == row // 2, jnp.where(row % 2 == 0, 1.0, -1.0), 0.0).astype(dtype)

@@ -43,7 +43,7 @@ from jaxmpc._rollout import constraints, cost_and_constraints
 from jaxmpc._solver_types import SolverOptions, Status
 
 __all__ = ["Direction", "Measures", "NewtonMatrices", "State", "advance", "barrier", "by_row_kind", "first_acceptable",
-           "initial_state", "measures", "newton_matrices", "padding_diagonal", "predictor_corrector",
+           "initial_state", "iteration", "measures", "newton_matrices", "padding_diagonal", "predictor_corrector",
            "proximal_weights", "row_units", "run", "step"]
 
 
@@ -568,11 +568,11 @@ def run(z0, problem, lay, options: SolverOptions, lam0=None) -> State:
 
         state, _ = lax.scan(body, state, None, length=max_iter + 1)
         return state
-    iteration = _iteration(options, max_iter)
-    return lax.while_loop(lambda st: ~st.done, lambda st: iteration(st, problem, lay, prox), state)
+    body = iteration(options, max_iter)
+    return lax.while_loop(lambda st: ~st.done, lambda st: body(st, problem, lay, prox), state)
 
 
-def _iteration(options: SolverOptions, max_iter: int):
+def iteration(options: SolverOptions, max_iter: int):
     """:func:`step` as ``(state, problem, lay, prox) → state``: branched for one problem, branch-free under vmap.
 
     Vmapped, a member-dependent ``lax.cond`` runs both of its branches for
@@ -582,10 +582,10 @@ def _iteration(options: SolverOptions, max_iter: int):
     member and its compile time against the branched one's in lock step).
     """
     @custom_vmap
-    def iteration(state, problem, lay, prox):
+    def one(state, problem, lay, prox):
         return step(state, problem, lay, options, max_iter, prox)
 
-    @iteration.def_vmap
+    @one.def_vmap
     def _batched(axis_size, in_batched, *args):
         # Members share what is not batched (a problem's constant fields): broadcast it to every member.
         args = jax.tree_util.tree_map(lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)),
@@ -593,4 +593,4 @@ def _iteration(options: SolverOptions, max_iter: int):
         out = jax.vmap(lambda st, p, ll, x: step(st, p, ll, options, max_iter, x, branch_free=True))(*args)
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
-    return iteration
+    return one
