@@ -12,7 +12,16 @@ as a single rollout, so it would be the weaker check).
 Evenly spaced members are then run alone by ``simulate`` and compared leaf by
 leaf: final truth state and every accumulated statistic except the solver
 iteration counts (round-off may change how many iterations a member takes to
-reach the same solution).  Writes its section of ``benchmarks/RESULTS.md``.
+reach the same solution).
+
+Each of those members also runs alone a second time with its starting height
+moved by one ulp: how far round-off in its own input moves its result.  A
+solve whose stopping iterate jumps within the solver's tolerance (a line-search
+or direction choice decided by round-off) moves the rest of the rollout by far
+more than round-off, and no implementation can agree with another below that.
+A member passes when batch and alone agree to the 1e-9 bound or to its own
+one-ulp sensitivity, whichever is larger.  Writes its section of
+``benchmarks/RESULTS.md``.
 """
 
 from __future__ import annotations
@@ -53,24 +62,20 @@ def main(argv=None) -> int:
     batch_s = time.perf_counter() - t0
     print(f"batch of {args.batch}: {batch_s:.1f} s (compile included)", file=sys.stderr, flush=True)
     picks = np.unique(np.linspace(0, args.batch - 1, args.members).round().astype(int))
-    rows, worst = [], 0.0
+    rows, worst, failing = [], 0.0, []
     for k in picks:
         one = jax.tree_util.tree_map(lambda a: np.asarray(a)[k], batch)
         alone = jaxmpc.simulate(one, config)
-        diffs = {}
-        for name in ("p", "q", "v", "w"):
-            diffs[f"final.{name}"] = float(np.max(np.abs(np.asarray(getattr(out.final, name))[k]
-                                                         - np.asarray(getattr(alone.final, name)))))
-        for name in out.stats._fields:
-            if name in ITERATION_LEAVES:
-                continue
-            a = np.asarray(getattr(out.stats, name))[k].astype(np.float64)
-            b = np.asarray(getattr(alone.stats, name)).astype(np.float64)
-            diffs[f"stats.{name}"] = 0.0 if a == b else float(np.abs(a - b))
-        top = max(diffs, key=diffs.get)
-        worst = max(worst, diffs[top])
-        rows.append((int(k), bool(np.asarray(out.stats.fallen)[k]), diffs[top], top))
-        print(f"member {k}: max |diff| {diffs[top]:.2e} ({top})", file=sys.stderr, flush=True)
+        top, diff = _largest_difference(jax.tree_util.tree_map(lambda a: np.asarray(a)[k], (out.final, out.stats)),
+                                        (alone.final, alone.stats))
+        nudged = jaxmpc.simulate(_height_one_ulp_up(one), config)
+        _, own = _largest_difference((nudged.final, nudged.stats), (alone.final, alone.stats))
+        worst = max(worst, diff)
+        if diff > max(TOL, own):
+            failing.append(int(k))
+        rows.append((int(k), bool(np.asarray(out.stats.fallen)[k]), diff, top, own))
+        print(f"member {k}: max |diff| {diff:.2e} ({top}); alone, start height + 1 ulp: {own:.2e}", file=sys.stderr,
+              flush=True)
     info = _machine.machine_info()
     lines = ["# Batch equals single: the closed loop under vmap", "",
              f"Written by `{info['script']}` on {started}, commit `{info['git_commit']}` (git describe --always "
@@ -80,18 +85,53 @@ def main(argv=None) -> int:
              f"({batch_s:.0f} s including compilation, "
              f"jax {info['jax']}, float64, {info['cpu_model']}, {info['cores']} cores); {len(picks)} evenly spaced "
              "members re-run alone with `simulate`. Compared: final truth state and every accumulated "
-             "statistic except the solver iteration counts.", "",
-             "| member | fallen | max abs difference | where |", "| --- | --- | --- | --- |"]
-    lines += [f"| {k} | {f} | {d:.2e} | {w} |" for k, f, d, w in rows]
+             "statistic except the solver iteration counts. Last column: the same member alone once more with its "
+             "starting height moved by one ulp, against its first lone run: how far round-off in its own input "
+             "moves its result.", "",
+             "| member | fallen | max abs difference, batch vs alone | where | alone vs alone, start height + 1 ulp |",
+             "| --- | --- | --- | --- | --- |"]
+    lines += [f"| {k} | {f} | {d:.2e} | {w} | {o:.2e} |" for k, f, d, w, o in rows]
     verdict = "within" if worst <= TOL else "OUTSIDE"
-    lines += ["", f"Largest difference {worst:.2e}: {verdict} the {TOL:g} bound.", ""]
+    lines += ["", f"Largest difference {worst:.2e}: {verdict} the {TOL:g} bound."]
+    beyond = [(k, d, o) for k, _, d, _, o in rows if d > TOL]
+    if beyond:
+        lines += ["", "Beyond the bound: " + "; ".join(
+            f"member {k} ({d:.2e}; one ulp of its own start height moves it by {o:.2e})" for k, d, o in beyond)
+            + ". Where the one-ulp figure is as large, a solve of that rollout stops at a different iterate "
+            "within the solver's tolerance when its input changes by round-off, and the batch cannot agree "
+            "more closely than the member agrees with itself."]
+    lines += ["", f"Members beyond both the bound and their own one-ulp sensitivity: {len(failing)}"
+              + (f" ({', '.join(map(str, failing))})." if failing else "."), ""]
     text = "\n".join(lines)
     if args.out:
         pathlib.Path(args.out).write_text(text, encoding="utf-8")
     else:
         _machine.write_section(ROOT / "benchmarks" / "RESULTS.md", "batch_equivalence", text)
-    print(f"largest difference {worst:.2e} ({verdict} {TOL:g})", file=sys.stderr)
-    return 0 if worst <= TOL else 1
+    print(f"largest difference {worst:.2e} ({verdict} {TOL:g}); beyond the bound and their own one-ulp "
+          f"sensitivity: {failing or 'none'}", file=sys.stderr)
+    return 1 if failing else 0
+
+
+def _largest_difference(a, b):
+    """``(where, value)``: the largest absolute difference between two ``(final, stats)`` pairs, the solver
+    iteration counts left out."""
+    (fa, sa), (fb, sb) = a, b
+    diffs = {f"final.{name}": float(np.max(np.abs(np.asarray(getattr(fa, name)) - np.asarray(getattr(fb, name)))))
+             for name in ("p", "q", "v", "w")}
+    for name in sa._fields:
+        if name in ITERATION_LEAVES:
+            continue
+        x, y = (np.asarray(getattr(t, name)).astype(np.float64) for t in (sa, sb))
+        diffs[f"stats.{name}"] = float(np.max(np.abs(x - y)))
+    top = max(diffs, key=diffs.get)
+    return top, diffs[top]
+
+
+def _height_one_ulp_up(scenario):
+    """The scenario with its starting height moved to the next float64 above."""
+    p = np.array(scenario.state.p, dtype=np.float64)
+    p[2] = np.nextafter(p[2], np.inf)
+    return scenario._replace(state=scenario.state._replace(p=p))
 
 
 if __name__ == "__main__":
