@@ -16,11 +16,12 @@ reach the same solution).
 
 Each of those members also runs alone a second time with its starting height
 moved by one ulp: how far round-off in its own input moves its result.  A
-solve whose stopping iterate jumps within the solver's tolerance (a line-search
-or direction choice decided by round-off) moves the rest of the rollout by far
-more than round-off, and no implementation can agree with another below that.
-A member passes when batch and alone agree to the 1e-9 bound or to its own
-one-ulp sensitivity, whichever is larger.  Writes its section of
+solve that stops at a different iterate when its input changes by round-off
+(the same iteration count, plans apart by up to the solver's tolerance) moves
+the rest of the rollout by far more than round-off, and then the member's lone
+result is itself one of two.
+A member passes when its batch result equals one of its two lone results
+(start as given, or one ulp up) to the 1e-9 bound.  Writes its section of
 ``benchmarks/RESULTS.md``.
 """
 
@@ -70,12 +71,14 @@ def main(argv=None) -> int:
                                         (alone.final, alone.stats))
         nudged = jaxmpc.simulate(_height_one_ulp_up(one), config)
         _, own = _largest_difference((nudged.final, nudged.stats), (alone.final, alone.stats))
+        _, to_nudged = _largest_difference(jax.tree_util.tree_map(lambda a: np.asarray(a)[k], (out.final, out.stats)),
+                                           (nudged.final, nudged.stats))
         worst = max(worst, diff)
-        if diff > max(TOL, own):
+        if min(diff, to_nudged) > TOL:
             failing.append(int(k))
-        rows.append((int(k), bool(np.asarray(out.stats.fallen)[k]), diff, top, own))
-        print(f"member {k}: max |diff| {diff:.2e} ({top}); alone, start height + 1 ulp: {own:.2e}", file=sys.stderr,
-              flush=True)
+        rows.append((int(k), bool(np.asarray(out.stats.fallen)[k]), diff, top, own, to_nudged))
+        print(f"member {k}: max |diff| {diff:.2e} ({top}); alone vs alone, start height + 1 ulp: {own:.2e}; batch vs "
+              f"that: {to_nudged:.2e}", file=sys.stderr, flush=True)
     info = _machine.machine_info()
     lines = ["# Batch equals single: the closed loop under vmap", "",
              f"Written by `{info['script']}` on {started}, commit `{info['git_commit']}` (git describe --always "
@@ -85,30 +88,31 @@ def main(argv=None) -> int:
              f"({batch_s:.0f} s including compilation, "
              f"jax {info['jax']}, float64, {info['cpu_model']}, {info['cores']} cores); {len(picks)} evenly spaced "
              "members re-run alone with `simulate`. Compared: final truth state and every accumulated "
-             "statistic except the solver iteration counts. Last column: the same member alone once more with its "
-             "starting height moved by one ulp, against its first lone run: how far round-off in its own input "
-             "moves its result.", "",
-             "| member | fallen | max abs difference, batch vs alone | where | alone vs alone, start height + 1 ulp |",
-             "| --- | --- | --- | --- | --- |"]
-    lines += [f"| {k} | {f} | {d:.2e} | {w} | {o:.2e} |" for k, f, d, w, o in rows]
+             "statistic except the solver iteration counts. Last two columns: the same member alone once more with "
+             "its starting height moved by one ulp, against its first lone run (how far round-off in its own input "
+             "moves its result) and against the batch.", "",
+             "| member | fallen | max abs difference, batch vs alone | where | alone vs alone, start height + 1 ulp "
+             "| batch vs alone, start height + 1 ulp |", "| --- | --- | --- | --- | --- | --- |"]
+    lines += [f"| {k} | {f} | {d:.2e} | {w} | {o:.2e} | {b:.2e} |" for k, f, d, w, o, b in rows]
     verdict = "within" if worst <= TOL else "OUTSIDE"
     lines += ["", f"Largest difference {worst:.2e}: {verdict} the {TOL:g} bound."]
-    beyond = [(k, d, o) for k, _, d, _, o in rows if d > TOL]
+    beyond = [(k, d, o, b) for k, _, d, _, o, b in rows if d > TOL]
     if beyond:
         lines += ["", "Beyond the bound: " + "; ".join(
-            f"member {k} ({d:.2e}; one ulp of its own start height moves it by {o:.2e})" for k, d, o in beyond)
+            f"member {k} ({d:.2e}; one ulp of its own start height moves it alone by {o:.2e}, and the batch result "
+            f"is {b:.2e} from that one)" for k, d, o, b in beyond)
             + ". Where the one-ulp figure is as large, a solve of that rollout stops at a different iterate "
-            "within the solver's tolerance when its input changes by round-off, and the batch cannot agree "
-            "more closely than the member agrees with itself."]
-    lines += ["", f"Members beyond both the bound and their own one-ulp sensitivity: {len(failing)}"
-              + (f" ({', '.join(map(str, failing))})." if failing else "."), ""]
+            "within the solver's tolerance when its input changes by round-off: the member's own result is one of "
+            "two, and the batch took the other."]
+    lines += ["", "Members whose batch result is neither of their two lone results to the bound: "
+              f"{len(failing)}" + (f" ({', '.join(map(str, failing))})." if failing else "."), ""]
     text = "\n".join(lines)
     if args.out:
         pathlib.Path(args.out).write_text(text, encoding="utf-8")
     else:
         _machine.write_section(ROOT / "benchmarks" / "RESULTS.md", "batch_equivalence", text)
-    print(f"largest difference {worst:.2e} ({verdict} {TOL:g}); beyond the bound and their own one-ulp "
-          f"sensitivity: {failing or 'none'}", file=sys.stderr)
+    print(f"largest difference {worst:.2e} ({verdict} {TOL:g}); batch result neither lone result: "
+          f"{failing or 'none'}", file=sys.stderr)
     return 1 if failing else 0
 
 
@@ -122,7 +126,7 @@ def _largest_difference(a, b):
         if name in ITERATION_LEAVES:
             continue
         x, y = (np.asarray(getattr(t, name)).astype(np.float64) for t in (sa, sb))
-        diffs[f"stats.{name}"] = float(np.max(np.abs(x - y)))
+        diffs[f"stats.{name}"] = float(np.max(np.where(x == y, 0.0, np.abs(x - y))))  # equal infinities: 0
     top = max(diffs, key=diffs.get)
     return top, diffs[top]
 

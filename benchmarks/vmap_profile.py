@@ -5,9 +5,13 @@
 The interior-point iteration (``step``) of 64 different trot problems at their
 case-D starting point, this process pinned to one core, float64:
 
-1. µs per member of one iteration at lock-step widths 1, 4, 16 and 64 (the
-   branch-free iteration, ``jax.vmap`` over the width, ``lax.map`` over the
-   groups) and one problem at a time (the branched iteration);
+1. µs per member of one iteration at lock-step widths 1, 2, 4, 8, 16 and 64
+   (the branch-free iteration, ``jax.vmap`` over the width, ``lax.map`` over
+   the groups) and one problem at a time (the branched iteration); and the
+   same for the iteration's derivatives alone (``_condensed.derivatives``:
+   the same code in both modes, no branch, no factorisation), which separates
+   what batching saves on XLA's per-operation cost from what the branch-free
+   iteration adds;
 2. XLA's own per-operation trace (``--xla_cpu_enable_xprof_traceme``, read
    from ``jax.profiler``'s Perfetto trace) of the width-64 lock step and of one
    at a time, summed by kind of operation per member, and the lock step's
@@ -42,7 +46,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 BATCH = 64
-WIDTHS = (1, 4, 16, 64)
+WIDTHS = (1, 2, 4, 8, 16, 64)
 REPEATS, STEPS = 5, 5
 TOP = 15
 CONTROL = "loops and branches (contain the others; not summed)"
@@ -71,10 +75,12 @@ def _kind(name: str) -> str:
 
 def main() -> int:
     import jax
+    import jax.numpy as jnp
     from jax import lax
 
     jax.config.update("jax_enable_x64", True)
     from benchmarks import _machine
+    from jaxmpc import _condensed
     from benchmarks.batched import repeated_steps, step_inputs
 
     _machine.pin_to_one_core()
@@ -92,6 +98,26 @@ def main() -> int:
             groups = jax.tree_util.tree_map(lambda x: x.reshape((BATCH // width, width) + x.shape[1:]), a)
             out = lax.map(lambda g: jax.vmap(repeated_steps(options, True, STEPS))(g), groups)
             return out.reshape((BATCH,) + out.shape[2:])
+        return jax.jit(grouped)
+
+    def derivatives_program(width):
+        """The derivatives alone, ``STEPS`` evaluations in a row per member; ``None``: one problem at a time."""
+        def one(a):
+            st, p, ll, _ = a
+
+            def body(c, _):
+                # Each evaluation depends on the last (z moved by 0 × its result), so none is hoisted or merged.
+                d = _condensed.derivatives(st.z + c, st.lam, p, ll)
+                return c + 0.0 * sum(jnp.sum(x) for x in jax.tree_util.tree_leaves(d)), None
+
+            return lax.scan(body, jnp.zeros((), st.z.dtype), None, length=STEPS)[0]
+
+        if width is None:
+            return jax.jit(lambda *a: lax.map(one, a))
+
+        def grouped(*a):
+            groups = jax.tree_util.tree_map(lambda x: x.reshape((BATCH // width, width) + x.shape[1:]), a)
+            return lax.map(jax.vmap(one), groups).reshape(BATCH)
         return jax.jit(grouped)
 
     def timed(compiled):
@@ -134,6 +160,14 @@ def main() -> int:
         compiled[width] = c
         print(f"  {np.median(times):.0f} µs per member and iteration", file=sys.stderr, flush=True)
 
+    der_rows = []
+    for width in WIDTHS + (None,):
+        label = "one at a time" if width is None else f"lock step {width}"
+        print(f"[vmap_profile] derivatives alone, {label}: compiling", file=sys.stderr, flush=True)
+        times = timed(derivatives_program(width).lower(*args).compile())
+        der_rows.append((label, float(np.median(times)), min(times), max(times)))
+        print(f"  {np.median(times):.0f} µs per member and evaluation", file=sys.stderr, flush=True)
+
     profiles = {w: traced(compiled[w]) for w in (BATCH, None)}
     shapes = {}
     for line in compiled[BATCH].as_text().splitlines():
@@ -149,6 +183,13 @@ def main() -> int:
              f"median of {REPEATS} calls after a compiling one.", "",
              "| iteration | µs per member (median) | min–max | compile s |", "| --- | --- | --- | --- |"]
     lines += [f"| {label} | {med:.0f} | {lo:.0f}–{hi:.0f} | {cs:.0f} |" for label, med, lo, hi, cs in rows]
+    single = der_rows[-1][1]
+    lines += ["", "The iteration's derivatives alone (`_condensed.derivatives`: objective, constraints, gradient, "
+              "Jacobian and both Hessians; the same code one at a time and in lock step, no branch), same problems "
+              f"and process, µs per member and evaluation, median of {REPEATS} calls; last column: one at a time "
+              "over the row (above 1: the row is cheaper per member):", "",
+              "| derivatives | µs per member (median) | min–max | one at a time ÷ this |", "| --- | --- | --- | --- |"]
+    lines += [f"| {label} | {med:.1f} | {lo:.1f}–{hi:.1f} | {single / med:.2f} |" for label, med, lo, hi in der_rows]
     kinds = sorted({_kind(k) for p, _ in profiles.values() for k in p})
     total = {w: sum(v for k, v in p.items() if _kind(k) != CONTROL) for w, (p, _) in profiles.items()}
     untraced = {w: med for w, (_, med, *_rest) in zip(WIDTHS + (None,), rows)}
