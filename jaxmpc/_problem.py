@@ -52,6 +52,7 @@ __all__ = [
     "objective",
     "problem_shapes",
     "seed_guess",
+    "translated",
     "validate_problem",
 ]
 
@@ -229,6 +230,24 @@ def max_violation(problem: Problem, X, U):
     v_eq = jnp.max(jnp.stack([jnp.max(jnp.abs(e)) for e in eq]))
     v_in = jnp.max(jnp.stack([jnp.max(jnp.maximum(g, 0.0)) for g in ineq]))
     return jnp.maximum(v_eq, v_in)
+
+
+def translated(problem: Problem, offset) -> Problem:
+    """The same problem in a frame moved horizontally by ``offset`` (2,) m: every world position less ``offset``.
+
+    On flat ground the problem is invariant under horizontal translation: the
+    cost (11) sees the states through ``x − x_d``, the inputs (18)–(21) and
+    the reach (23) the feet relative to the body, and the dynamics (9) depend
+    on positions only through those lever arms.  So a solution of the moved
+    problem, moved back, is a solution of this one.  World positions are the
+    measured and desired positions, the current footholds and the reference
+    footholds; the heights stay.
+    """
+    offset = jnp.asarray(offset, problem.x0.dtype)
+    shift = jnp.concatenate([offset, jnp.zeros((1,), offset.dtype)])
+    return problem._replace(x0=problem.x0.at[:2].add(-offset), xd=problem.xd.at[:, :2].add(-offset[None]),
+                            footholds=problem.footholds - shift[None],
+                            pref=None if problem.pref is None else problem.pref - shift[None, None])
 
 
 def seed_guess(problem: Problem, *, forces: bool = True, footholds: bool = True):

@@ -6,6 +6,15 @@ of :mod:`jaxmpc._interior_point`; results speak the paper's variables.  By
 default the solution map has a ``custom_vjp`` (:mod:`jaxmpc._implicit`):
 ``jax.grad`` through :func:`solve` differentiates at the solution, not
 through the iterations.
+
+Every problem is solved in a frame centred horizontally on its measured
+position (:func:`jaxmpc._problem.translated`; the problem is invariant under
+horizontal translation).  The cost's round-off grows with the distance of the
+positions from the origin, and near a solution the line search's Armijo test
+compares decreases of the size of that round-off: 10 m from the origin the
+cost's round-off was ~10× its size at the origin, 100 m away ~100×, and
+there round-off decided whether a full Newton step was taken.  Centred, a
+solve takes the same iterates wherever the robot has walked.
 """
 
 from __future__ import annotations
@@ -21,7 +30,7 @@ from jaxmpc._batching import QUEUE_SLOTS, Queue, batch_chunk, map_batch
 from jaxmpc._implicit import converged, solve_implicit, solve_implicit_queue
 from jaxmpc._interior_point import run
 from jaxmpc._layout import encode, layout, required_sizes
-from jaxmpc._problem import Problem, max_violation, objective, validate_problem
+from jaxmpc._problem import Problem, max_violation, objective, translated, validate_problem
 from jaxmpc._rollout import decode
 from jaxmpc._solver_types import Guess, Solution, SolverOptions, Status
 from jaxmpc._validation import check_array, check_type
@@ -43,10 +52,11 @@ def solve(problem: Problem, options: SolverOptions = SolverOptions(), init: Gues
         A :class:`Solution`.  A failed member reports its status; it never
         turns the batch into NaN.
     """
+    origin, problem, init = _centred(problem, init)
     lay, z0, lam0 = _start(problem, options, init)
     if options.unrolled:
-        return _finish(run(z0, problem, lay, options, lam0), problem, lay, options)
-    return _finish(solve_implicit(options, z0, problem, lay, lam0), problem, lay, options)
+        return _finish(run(z0, problem, lay, options, lam0), problem, lay, options, origin)
+    return _finish(solve_implicit(options, z0, problem, lay, lam0), problem, lay, options, origin)
 
 
 def solve_batch(problem: Problem, options: SolverOptions = SolverOptions(), init: Guess | None = None, *,
@@ -73,9 +83,19 @@ def solve_batch(problem: Problem, options: SolverOptions = SolverOptions(), init
         raise ValueError(f"slots must be a positive integer, got {slots!r}")
     if options.unrolled or options.method != "interior_point":
         return jax.vmap(lambda p, i: solve(p, options, i))(problem, init)
+    origin, problem, init = jax.vmap(_centred)(problem, init)
     lay, z0, lam0 = jax.vmap(lambda p, i: _start(p, options, i))(problem, init)
     state = solve_implicit_queue(options, int(slots), z0, problem, lay, active, lam0)
-    return jax.vmap(lambda st, p, ll: _finish(st, p, ll, options))(state, problem, lay)
+    return jax.vmap(lambda st, p, ll, o: _finish(st, p, ll, options, o))(state, problem, lay, origin)
+
+
+def _centred(problem: Problem, init: Guess | None):
+    """``(origin (2,), problem, init)``: the problem and guess in the frame centred horizontally on x̂_0 (module
+    docstring).  The origin carries no derivative: the solution map is the same in every frame."""
+    origin = lax.stop_gradient(jnp.asarray(problem.x0)[:2])
+    if init is not None:
+        init = init._replace(X=jnp.asarray(init.X).at[:, :2].add(-origin[None]))
+    return origin, translated(problem, origin), init
 
 
 def _start(problem: Problem, options: SolverOptions, init: Guess | None):
@@ -99,8 +119,9 @@ def _start(problem: Problem, options: SolverOptions, init: Guess | None):
     return jax.tree_util.tree_map(lax.stop_gradient, lay), lax.stop_gradient(z0), lam0
 
 
-def _finish(state, problem: Problem, lay, options: SolverOptions) -> Solution:
-    """The :class:`Solution` in the paper's variables from the final iterate."""
+def _finish(state, problem: Problem, lay, options: SolverOptions, origin) -> Solution:
+    """The :class:`Solution` in the paper's variables from the final iterate, moved back from the centred frame
+    (``problem``: the centred one) by ``origin``."""
     T = problem.dt.shape[0]
     if not options.unrolled:
         # A solve that did not converge has no solution map to differentiate: its
@@ -118,10 +139,13 @@ def _finish(state, problem: Problem, lay, options: SolverOptions) -> Solution:
     lam_r = jnp.zeros((T, 4), X.dtype).at[lay.slot_stage, lay.slot_foot].add(
         jnp.where(lay.slot_valid, state.lam[4 * S:], 0.0))
     status = jnp.where(lay.overflow, Status.LAYOUT_OVERFLOW, state.status).astype(jnp.int32)
-    return Solution(X=X, U=U, objective=objective(problem, X, U), iterations=state.k,
+    # The footholds among the free variables are world positions too.
+    z = state.z + jnp.concatenate([jnp.zeros(3 * S, X.dtype),
+                                   jnp.where(lay.hold_valid[:, None], origin[None], 0.0).reshape(-1)])
+    return Solution(X=X.at[:, :2].add(origin[None]), U=U, objective=objective(problem, X, U), iterations=state.k,
                     violation=max_violation(problem, X, U), stationarity=state.stationarity,
                     complementarity=state.complementarity, status=status, friction_multiplier=lam_f,
-                    reach_multiplier=lam_r, z=state.z)
+                    reach_multiplier=lam_r, z=z)
 
 
 def idle_solution(problem: Problem, options: SolverOptions, init: Guess | None, plan: Guess) -> Solution:

@@ -47,7 +47,7 @@ from jaxmpc._experiments import _replay_jit, closed_loop_jit, prepare, resolve_c
 from jaxmpc._loop import closed_loop, initial_guess, interp, reference_plan, shift_plan, stages_in_first_phase
 from jaxmpc._scenario import LoopConfig, Rollout, make_pushes, ramp_commands, stack_scenarios, standing_start
 from jaxmpc._gaits import gait_table, horizon
-from jaxmpc._problem import build_problem
+from jaxmpc._problem import build_problem, translated
 from jaxmpc._params import Params, Weights
 from jaxmpc._simulator import TruthState
 from jaxmpc._solver import solve
@@ -404,6 +404,28 @@ def test_primal_dual_warm_start_runs_the_same_loop(trot):
     again = jax.jit(lambda P, G: jax.lax.map(lambda a: solve(a[0], config.solver, a[1]), (P, G)))(problems, guesses)
     assert np.array_equal(np.asarray(again.iterations), np.asarray(log.iterations))
     np.testing.assert_allclose(again.U, log.plan_U, rtol=0, atol=1e-12)
+
+
+def test_solves_do_not_depend_on_where_the_robot_walks(trot):
+    """The loop's solves moved 1 km away take the same iterations to the same plans (moved back).
+
+    The problem is invariant under horizontal translation, and every solve runs centred on its measured
+    position (jaxmpc._solver).  Uncentred, the cost's round-off grows with the distance from the origin and,
+    near a solution, decides whether the line search takes the full Newton step: at 1 km one of these 12
+    solves took an iteration more and the plans moved by 1.4e-10 (measured); centred, they are bit for bit
+    the same (measured: plans 0, positions 1e-13 after moving back).
+    """
+    scenario, config = prepare(_scenario(1.0), CONFIG, batched=False)
+    problems, guesses = _replay_jit(scenario, trot.log, config=config)
+    offset = jnp.array([1000.0, -700.0])
+    far = jax.vmap(lambda p: translated(p, -offset))(problems)
+    far_guesses = guesses._replace(X=guesses.X.at[..., :2].add(offset))
+    run = jax.jit(lambda P, G: jax.lax.map(lambda a: solve(a[0], config.solver, a[1]), (P, G)))
+    near, away = run(problems, guesses), run(far, far_guesses)
+    assert np.array_equal(np.asarray(away.iterations), np.asarray(near.iterations))
+    np.testing.assert_allclose(away.U, near.U, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(away.X[..., :2]) - np.asarray(offset), near.X[..., :2], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(away.X[..., 2:], near.X[..., 2:], rtol=0, atol=1e-12)
 
 
 def test_command_schedule_interpolation():
