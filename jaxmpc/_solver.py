@@ -11,10 +11,9 @@ Every problem is solved in a frame centred horizontally on its measured
 position (:func:`jaxmpc._problem.translated`; the problem is invariant under
 horizontal translation).  The cost's round-off grows with the distance of the
 positions from the origin, and near a solution the line search's Armijo test
-compares decreases of the size of that round-off: 10 m from the origin the
-cost's round-off was ~10× its size at the origin, 100 m away ~100×, and
-there round-off decided whether a full Newton step was taken.  Centred, a
-solve takes the same iterates wherever the robot has walked.
+compares decreases of the size of that round-off, so uncentred, round-off
+decided whether some full Newton steps were taken (``benchmarks/round_off.py``).
+Centred, a solve takes the same iterates wherever the robot has walked.
 """
 
 from __future__ import annotations
