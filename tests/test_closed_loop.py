@@ -412,8 +412,9 @@ def test_solves_do_not_depend_on_where_the_robot_walks(trot):
     The problem is invariant under horizontal translation, and every solve runs centred on its measured
     position (jaxmpc._solver).  Uncentred, the cost's round-off grows with the distance from the origin and,
     near a solution, decides whether the line search takes the full Newton step: at 1 km one of these 12
-    solves took an iteration more and the plans moved by 1.4e-10 (measured); centred, they are bit for bit
-    the same (measured: plans 0, positions 1e-13 after moving back).
+    solves took an iteration more (measured).  Moving the data 1 km away and back rounds its positions by
+    ~1e-13 m, so the plans need only agree to what that moves them: benchmarks/round_off.py measures centred
+    plans within 5e-9 of the origin's for 300 cold trot problems moved 1 km; these agreed bit for bit.
     """
     scenario, config = prepare(_scenario(1.0), CONFIG, batched=False)
     problems, guesses = _replay_jit(scenario, trot.log, config=config)
@@ -423,9 +424,9 @@ def test_solves_do_not_depend_on_where_the_robot_walks(trot):
     run = jax.jit(lambda P, G: jax.lax.map(lambda a: solve(a[0], config.solver, a[1]), (P, G)))
     near, away = run(problems, guesses), run(far, far_guesses)
     assert np.array_equal(np.asarray(away.iterations), np.asarray(near.iterations))
-    np.testing.assert_allclose(away.U, near.U, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(np.asarray(away.X[..., :2]) - np.asarray(offset), near.X[..., :2], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(away.X[..., 2:], near.X[..., 2:], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(away.U, near.U, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(np.asarray(away.X[..., :2]) - np.asarray(offset), near.X[..., :2], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(away.X[..., 2:], near.X[..., 2:], rtol=0, atol=1e-9)
 
 
 def test_command_schedule_interpolation():
