@@ -67,12 +67,11 @@ def main(argv=None) -> int:
     for k in picks:
         one = jax.tree_util.tree_map(lambda a: np.asarray(a)[k], batch)
         alone = jaxmpc.simulate(one, config)
-        top, diff = _largest_difference(jax.tree_util.tree_map(lambda a: np.asarray(a)[k], (out.final, out.stats)),
-                                        (alone.final, alone.stats))
+        in_batch = jax.tree_util.tree_map(lambda a: np.asarray(a)[k], (out.final, out.stats))
+        top, diff = _largest_difference(in_batch, (alone.final, alone.stats))
         nudged = jaxmpc.simulate(_height_one_ulp_up(one), config)
         _, own = _largest_difference((nudged.final, nudged.stats), (alone.final, alone.stats))
-        _, to_nudged = _largest_difference(jax.tree_util.tree_map(lambda a: np.asarray(a)[k], (out.final, out.stats)),
-                                           (nudged.final, nudged.stats))
+        _, to_nudged = _largest_difference(in_batch, (nudged.final, nudged.stats))
         worst = max(worst, diff)
         if min(diff, to_nudged) > TOL:
             failing.append(int(k))

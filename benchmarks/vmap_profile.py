@@ -88,6 +88,10 @@ def main() -> int:
     info = _machine.machine_info()  # at the start: the commit is the code that runs
     args, options = step_inputs("trot", BATCH, 1000)
 
+    def in_groups(a, width):
+        """``a``'s members as ``BATCH // width`` groups of ``width`` (a new leading axis)."""
+        return jax.tree_util.tree_map(lambda x: x.reshape((BATCH // width, width) + x.shape[1:]), a)
+
     def program(width):
         """``width`` members in lock step (vmap), the groups one after another; ``None``: the branched
         iteration one problem at a time."""
@@ -95,8 +99,7 @@ def main() -> int:
             return jax.jit(lambda *a: lax.map(repeated_steps(options, False, STEPS), a))
 
         def grouped(*a):
-            groups = jax.tree_util.tree_map(lambda x: x.reshape((BATCH // width, width) + x.shape[1:]), a)
-            out = lax.map(lambda g: jax.vmap(repeated_steps(options, True, STEPS))(g), groups)
+            out = lax.map(lambda g: jax.vmap(repeated_steps(options, True, STEPS))(g), in_groups(a, width))
             return out.reshape((BATCH,) + out.shape[2:])
         return jax.jit(grouped)
 
@@ -116,8 +119,7 @@ def main() -> int:
             return jax.jit(lambda *a: lax.map(one, a))
 
         def grouped(*a):
-            groups = jax.tree_util.tree_map(lambda x: x.reshape((BATCH // width, width) + x.shape[1:]), a)
-            return lax.map(jax.vmap(one), groups).reshape(BATCH)
+            return lax.map(jax.vmap(one), in_groups(a, width)).reshape(BATCH)
         return jax.jit(grouped)
 
     def timed(compiled):
