@@ -18,6 +18,14 @@ IPOPT in the same loop (the peer): the batch-1 rollout's problems solved by IPOP
 (CasADi, tol 1e-6, case-D seed), plus the loop's non-solver time, gives an
 estimate of IPOPT's robot-s/s on one process; ratios compare the same number of
 processes (two processes: IPOPT estimated as twice its one-process rate).
+
+Compile: ``lower(...).compile()`` of the row's program, timed on its own
+before the first call (tracing, lowering and XLA's compile).
+
+Two processes: the largest batch split over two processes pinned to one core
+each, for the default solver and for the SQP mode's capped variants
+(``benchmarks/sqp.py``; warm from the shifted plan, the plan of the last
+iterate used whatever its status), with the loop's outcomes beside each.
 """
 
 from __future__ import annotations
@@ -44,6 +52,15 @@ VMAP_MAX_BATCH = 64  # whole-batch vmap rows, for comparison (slower on the CPU;
 TARGET = 200.0  # robot-s/s (issue: 1,000 rollouts of 10 s in under a minute)
 MAX_REPEATS = 5
 REPEAT_BUDGET_S = 120.0  # stop repeating a batch size once this much time has been spent on it
+# Solver variants of the two-process run: (label, LoopConfig fields, SolverOptions fields).  The default
+# first; then the SQP mode capped at 2 iterations and at 1 (a real-time iteration), the fast options of
+# docs/solver.md, whose closed-loop outcomes are reported beside their speed.
+TWO_PROCESS_VARIANTS = (
+    ("interior point, case-D seed (the default)", {}, {}),
+    ("SQP, 2 iterations, warm", dict(seed="warm", on_failure="iterate"), dict(method="sqp", max_iterations=2)),
+    ("SQP, real-time iteration (1), warm", dict(seed="warm", on_failure="iterate"),
+     dict(method="sqp", max_iterations=1)),
+)
 
 
 def log(msg: str) -> None:
@@ -84,8 +101,11 @@ def measure_batch(batch: int, share: bool, chunk: int | None = 1) -> dict:
     config = jaxmpc.LoopConfig(duration=DURATION, log="summary")
     scenario, config = prepare(scenario, config, batched=True)
     chunk_n = batch if chunk is None else chunk
+    t0 = time.perf_counter()
+    closed_loop_batch_jit.lower(scenario, config=config, chunk=chunk_n).compile()
+    compile_s = time.perf_counter() - t0
     fn = lambda s: closed_loop_batch_jit(s, config=config, chunk=chunk_n)  # noqa: E731
-    first_s, out = _timed(fn, scenario)  # compilation and one run
+    first_s, out = _timed(fn, scenario)  # one run (and a second compile where the call does not reuse the first)
     times = []
     spent = 0.0
     while len(times) < MAX_REPEATS and (len(times) < 3 or spent < REPEAT_BUDGET_S) and spent < 3 * REPEAT_BUDGET_S:
@@ -98,7 +118,8 @@ def measure_batch(batch: int, share: bool, chunk: int | None = 1) -> dict:
     times = np.asarray(times)
     med = float(np.median(times))
     res = {
-        "batch": batch, "chunk": chunk, "first_call_s": first_s, "repeats": len(times), "median_s": med,
+        "batch": batch, "chunk": chunk, "compile_s": compile_s, "first_call_s": first_s, "repeats": len(times),
+        "median_s": med,
         "min_s": float(times.min()), "max_s": float(times.max()),
         "robot_s_per_s": batch * DURATION / med, "fallen": int(s.fallen.sum()),
         "solves": int(s.solves.sum()), "failures": int(s.failures.sum()),
@@ -131,7 +152,24 @@ def measure_batch(batch: int, share: bool, chunk: int | None = 1) -> dict:
     return res
 
 
-def _two_process_worker(core, batch, members, repeats, conn):
+def _outcomes(stats) -> dict:
+    """A batch's loop outcomes as sums and maxima (so that processes' parts add up)."""
+    s = {k: np.asarray(v) for k, v in stats._asdict().items()}
+    return {"rollouts": int(s["fallen"].size), "fallen": int(s["fallen"].sum()), "solves": int(s["solves"].sum()),
+            "failures": int(s["failures"].sum()), "iterations": float(s["iterations"].sum()),
+            "max_iterations": int(s["max_iterations"].max()), "speed_error": float(s["speed_error"].sum()),
+            "velocity_error": float(s["velocity_error"].sum()), "samples": int(s["samples"].sum()),
+            "tracking": float(s["tracking_cost"].sum()), "roll": float(s["max_abs_roll"].max()),
+            "pitch": float(s["max_abs_pitch"].max()), "reach": int(s["reach_events"].sum())}
+
+
+def _merged(parts: list[dict]) -> dict:
+    """:func:`_outcomes` of several processes as one batch's."""
+    most = ("max_iterations", "roll", "pitch")
+    return {k: (max if k in most else sum)(p[k] for p in parts) for k in parts[0]}
+
+
+def _two_process_worker(core, batch, members, repeats, variant, conn):
     """One pinned process of the two-process run: its share of the sweep, compiled, timed on "go"."""
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
     if hasattr(os, "sched_setaffinity"):
@@ -142,28 +180,31 @@ def _two_process_worker(core, batch, members, repeats, conn):
     import jaxmpc
     from jaxmpc._experiments import closed_loop_batch_jit, prepare
 
+    _, loop_kw, solver_kw = TWO_PROCESS_VARIANTS[variant]
     full = sweep(batch)
     scenario = jax.tree_util.tree_map(lambda a: np.asarray(a)[np.asarray(members)], full)
-    config = jaxmpc.LoopConfig(duration=DURATION, log="summary")
+    config = jaxmpc.LoopConfig(duration=DURATION, log="summary", solver=jaxmpc.SolverOptions(**solver_kw),
+                               **loop_kw)
     scenario, config = prepare(scenario, config, batched=True)
     out = jax.block_until_ready(closed_loop_batch_jit(scenario, config=config, chunk=1))
     conn.send("ready")
     assert conn.recv() == "go"
     for _ in range(repeats):
         out = jax.block_until_ready(closed_loop_batch_jit(scenario, config=config, chunk=1))
-    conn.send(int(np.asarray(out.stats.fallen).sum()))
+    conn.send(_outcomes(out.stats))
 
 
-def measure_two_processes(batch: int, repeats: int = 2, processes: int = 2) -> dict:
-    """The sweep of ``batch`` rollouts split over ``processes`` processes pinned to one core each."""
+def measure_two_processes(batch: int, repeats: int = 2, processes: int = 2, variant: int = 0) -> dict:
+    """The sweep of ``batch`` rollouts split over ``processes`` processes pinned to one core each, solved by
+    ``TWO_PROCESS_VARIANTS[variant]``."""
     from benchmarks.solve import run_pinned, usable_cores
 
     cores = usable_cores(processes)
-    args = [(cores[i], batch, list(range(i, batch, len(cores))), repeats) for i in range(len(cores))]
-    wall, fallen = run_pinned(_two_process_worker, args, 3600, "closed-loop")
+    args = [(cores[i], batch, list(range(i, batch, len(cores))), repeats, variant) for i in range(len(cores))]
+    wall, parts = run_pinned(_two_process_worker, args, 3600, "closed-loop")
     per = wall / repeats
     return {"batch": batch, "processes": len(cores), "repeats": repeats, "median_s": per,
-            "robot_s_per_s": batch * DURATION / per, "fallen": int(sum(fallen))}
+            "robot_s_per_s": batch * DURATION / per, "label": TWO_PROCESS_VARIANTS[variant][0], **_merged(parts)}
 
 
 def ipopt_in_loop(problems, running, loop_s: float, solver_s: float, plans=None) -> dict:
@@ -195,13 +236,8 @@ def ipopt_in_loop(problems, running, loop_s: float, solver_s: float, plans=None)
             "robot_s_per_s": DURATION / loop}
 
 
-def _compile_s(r: dict) -> float:
-    """A row's compile time: its first call (compile and one run) less the median run."""
-    return max(r["first_call_s"] - r["median_s"], 0.0)
-
-
 def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, started: str, total_s: float,
-           two: dict | None = None) -> str:
+           variants: list[dict] | None = None) -> str:
     from benchmarks._machine import machine_table
 
     lines = [
@@ -222,17 +258,19 @@ def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, sta
         "The truth model and problem building are vmapped over the batch; each phase's solves run one after "
         "another (`lax.map`, chunk 1: the default of `simulate_batch` on the CPU, each solve stopping at its own "
         "iteration count) or all vmapped (chunk = batch: every solve runs as long as the slowest).", "",
-        "| batch | rollouts in lock step | robot-s/s | wall s median (min–max) | repeats | first call s (compile + run) | "
-        "compile s (first call − median) | solver share | fallen | failed solves | iterations mean (max) |",
+        "| batch | rollouts in lock step | robot-s/s | wall s median (min–max) | repeats | compile s (lower + "
+        "compile, timed) | first call s | solver share | fallen | failed solves | iterations mean (max) |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in results:
         share = f"{100 * r['solver_share']:.0f} %" if "solver_share" in r else "not measured"
         mode = "1 (lax.map)" if r.get("chunk") == 1 else ("all (vmap)" if r.get("chunk") is None else str(r["chunk"]))
         lines.append(f"| {r['batch']} | {mode} | {r['robot_s_per_s']:.1f} | {r['median_s']:.3f} ({r['min_s']:.3f}–"
-                     f"{r['max_s']:.3f}) | {r['repeats']} | {r['first_call_s']:.1f} | "
-                     f"{_compile_s(r):.1f} | {share} | {r['fallen']} | "
+                     f"{r['max_s']:.3f}) | {r['repeats']} | {r['compile_s']:.1f} | "
+                     f"{r['first_call_s']:.1f} | {share} | {r['fallen']} | "
                      f"{r['failures']} | {r['iterations_mean']:.2f} ({r['max_iterations']}) |")
+    variants = variants or []
+    two = variants[0] if variants else None
     if two is not None:
         lines.append(f"| {two['batch']} | {two['processes']} processes pinned to one core each, lax.map in each | "
                      f"{two['robot_s_per_s']:.1f} | {two['median_s']:.3f} (mean) | {two['repeats']} | | | | "
@@ -240,14 +278,16 @@ def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, sta
     best = max(results + ([two] if two else []), key=lambda r: r["robot_s_per_s"])
     one = next(r for r in results if r["batch"] == 1)
     where = f"batch {best['batch']}" + (f" on {best['processes']} processes" if "processes" in best else "")
-    slowest = max(results, key=_compile_s)
+    slowest = max(results, key=lambda r: r["compile_s"])
     lines += ["", f"Best: {best['robot_s_per_s']:.1f} robot-s/s at {where} "
               f"({best['robot_s_per_s'] / TARGET:.2f}× the target). Solver share: the same batch run once more with the "
               "solver capped at 0 iterations (one evaluation per solve; the RK4 truth model, problem building and the "
               "scan unchanged); the difference in wall time, scaled by (iterations + 1) / iterations, over the loop's "
               f"wall time. Not measured above batch {SHARE_MAX_BATCH}. Longest compile: "
-              f"{_compile_s(slowest):.1f} s (batch {slowest['batch']}, "
+              f"{slowest['compile_s']:.1f} s (batch {slowest['batch']}, "
               f"{'lax.map' if slowest.get('chunk') == 1 else 'vmap'}).", ""]
+    if len(variants) > 1:
+        lines += _variant_table(variants)
     if ipopt is not None:
         jx_conv = ipopt.get("jaxmpc_converged")
         lines += ["## Peer in the same loop: IPOPT", "",
@@ -277,6 +317,29 @@ def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, sta
                       f"{two['processes'] * ipopt['robot_s_per_s']:.1f} | 1 |"]
         lines.append("")
     return "\n".join(lines) + "\n"
+
+
+def _variant_table(variants: list[dict]) -> list[str]:
+    """The two-process runs of each solver variant, with the loop's outcomes."""
+    base = variants[0]
+    lines = ["## Two processes: solver variants", "",
+             f"Batch {base['batch']} on {base['processes']} processes pinned to one core each, `lax.map` in each, "
+             "each variant compiled in its workers before the timed passes (mean of "
+             f"{base['repeats']}). *Unconverged*: solves whose status is not SUCCESS; for the capped SQP rows that "
+             "is by design (`on_failure=\"iterate\"`: the last iterate's plan is used). Errors are means over the "
+             "settled samples, tracking cost the mean per rollout, roll and pitch the largest over the batch.", "",
+             "| solver | robot-s/s | wall s (mean) | ÷ default | fallen | unconverged / solves | iterations mean (max) "
+             "| speed error m/s | velocity error m/s | tracking cost | max roll rad | max pitch rad | reach events |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for v in variants:
+        samples = max(v["samples"], 1)
+        lines.append(f"| {v['label']} | {v['robot_s_per_s']:.1f} | {v['median_s']:.3f} | "
+                     f"{v['robot_s_per_s'] / base['robot_s_per_s']:.2f} | {v['fallen']} | "
+                     f"{v['failures']} / {v['solves']} | {v['iterations'] / max(v['solves'], 1):.2f} "
+                     f"({v['max_iterations']}) | {v['speed_error'] / samples:.4f} | "
+                     f"{v['velocity_error'] / samples:.4f} | {v['tracking'] / max(v['rollouts'], 1):.4f} | "
+                     f"{v['roll']:.3f} | {v['pitch']:.3f} | {v['reach']} |")
+    return lines + [""]
 
 
 def main(argv=None) -> int:
@@ -323,16 +386,19 @@ def main(argv=None) -> int:
         r = measure_batch(b, share=False, chunk=None)
         log(f"   {r['robot_s_per_s']:.1f} robot-s/s, median {r['median_s']:.3f} s over {r['repeats']}")
         results.append(r)
-    two = None
+    variants = []
     if not args.no_two_processes:
         b2 = max(batches)
-        log(f"== batch {b2} on two pinned processes")
-        try:
-            two = measure_two_processes(b2)
-            log(f"   {two['robot_s_per_s']:.1f} robot-s/s")
-        except Exception as err:  # noqa: BLE001  (reported, the rest of the run stands)
-            log(f"   two-process run failed: {err!r}")
-    text = report(results, ipopt, info, args.quick, started, time.perf_counter() - t_all, two)
+        for k, (label, _, _) in enumerate(TWO_PROCESS_VARIANTS):
+            log(f"== batch {b2} on two pinned processes [{k + 1}/{len(TWO_PROCESS_VARIANTS)}]: {label}")
+            try:
+                variants.append(measure_two_processes(b2, variant=k))
+                log(f"   {variants[-1]['robot_s_per_s']:.1f} robot-s/s")
+            except Exception as err:  # noqa: BLE001  (reported, the rest of the run stands)
+                log(f"   two-process run failed: {err!r}")
+                if k == 0:
+                    break
+    text = report(results, ipopt, info, args.quick, started, time.perf_counter() - t_all, variants)
     if args.out:
         out = pathlib.Path(args.out)
         out.write_text(text, encoding="utf-8")
