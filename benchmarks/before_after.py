@@ -7,7 +7,10 @@ and ``benchmarks/closed_loop.py`` wrote into ``benchmarks/RESULTS.md`` at the
 commit ``--before`` (default: the run the batched-solver work started from)
 and into the working tree's file now, and writes them side by side, with the
 commit and date of each run, into the ``before_after`` section of
-``docs/solver.md``.  Each run had its own machine state (this 2-core machine
+``docs/solver.md``.  ``solve.py --sections`` reruns some sections and
+keeps the others, so each figure of the solver benchmark also names the
+section run it comes from (the script's section run log: section, commit,
+start).  Each run had its own machine state (this 2-core machine
 varies by a factor of two or more between runs), so a ratio of single
 figures is indicative only; like-for-like comparisons are in the scripts'
 own interleaved tables.
@@ -65,8 +68,9 @@ def _find(tabs, under: dict, column: str, where) -> str:
     return "–"
 
 
-def figures(md: str) -> list[tuple[str, str]]:
-    """``(quantity, value)`` pairs of one RESULTS.md."""
+def figures(md: str) -> list[tuple[str, str, str | None]]:
+    """``(quantity, value, section)`` of one RESULTS.md; ``section`` the solver benchmark's section (its run
+    log's name) or ``None`` for another script's figure."""
     tabs = tables(md)
     out = []
     solver, loop = r"jaxmpc solver benchmark", r"jaxmpc closed-loop benchmark"
@@ -74,30 +78,50 @@ def figures(md: str) -> list[tuple[str, str]]:
         a = {1: solver, 2: r"^\(a\)", 4: rf"^{gait} N="}
         b = {1: solver, 2: r"^\(b\)", 4: rf"^{gait} N="}
         cold = lambda r: r.get("start", "").startswith("cold (case-D")  # noqa: E731
-        out.append((f"{gait}: single cold solve, median ms", _find(tabs, a, "median ms", cold)))
-        out.append((f"{gait}: single cold solve, mean iterations", _find(tabs, a, "mean iters", cold)))
+        out.append((f"{gait}: single cold solve, median ms", _find(tabs, a, "median ms", cold), f"latency:{gait}"))
+        out.append((f"{gait}: single cold solve, mean iterations", _find(tabs, a, "mean iters", cold),
+                    f"latency:{gait}"))
         for batch, mode, label in ((64, "lax.map, chunk 1", "`lax.map`"),
                                    (64, "vmap whole batch", "whole batch vmapped")):
             out.append((f"{gait}: batch {batch}, {label}, solves/s",
                         _find(tabs, b, "solves/s (median)", lambda r: r.get("batch") == str(batch)
-                              and r.get("mode") == mode)))
+                              and r.get("mode") == mode), f"throughput:{gait}"))
         out.append((f"{gait}: batch 1024, two pinned processes, solves/s",
                     _find(tabs, b, "solves/s (median)", lambda r: r.get("batch") == "1024"
-                          and "2 processes" in r.get("mode", "") and "IPOPT" not in r.get("mode", ""))))
+                          and "2 processes" in r.get("mode", "") and "IPOPT" not in r.get("mode", "")),
+                    f"throughput:{gait}"))
     e = {1: solver, 2: r"^\(e\)"}
     for gait in GAITS + ("pace", "pronk"):
         row = lambda r, g=gait: r.get("gait") == g  # noqa: E731
-        out.append((f"{gait}: perturbed problems (e), converged", _find(tabs, e, "jaxmpc converged", row)))
-        out.append((f"{gait}: perturbed problems (e), mean iterations", _find(tabs, e, "mean iters", row)))
+        out.append((f"{gait}: perturbed problems (e), converged", _find(tabs, e, "jaxmpc converged", row),
+                    f"convergence:{gait}"))
+        out.append((f"{gait}: perturbed problems (e), mean iterations", _find(tabs, e, "mean iters", row),
+                    f"convergence:{gait}"))
     q = {1: r"^Batched solves"}
     for batch in (64, 1024):
         out.append((f"trot: batch {batch}, queued lock step ÷ `lax.map` (batched.py, same run)",
                     _find(tabs, q, "÷ `lax.map`", lambda r, b=batch: r.get("batch") == str(b)
-                          and r.get("mode", "").startswith("queued")).split(" (")[0]))
+                          and r.get("mode", "").startswith("queued")).split(" (")[0], None))
     out.append(("closed loop, batch 1024, two pinned processes, robot-s/s",
                 _find(tabs, {1: loop, 2: "Robot-seconds"}, "robot-s/s",
-                      lambda r: r.get("batch") == "1024" and "2 processes" in r.get("rollouts in lock step", ""))))
+                      lambda r: r.get("batch") == "1024" and "2 processes" in r.get("rollouts in lock step", "")),
+                None))
     return out
+
+
+def _section_run(md: str, section: str | None) -> str:
+    """``commit, start`` of ``section``'s run in the solver benchmark's section run log ("" for another script's
+    figure, "–" where the file has no such log or row)."""
+    if section is None:
+        return ""
+    tabs = tables(md)
+    for heads, header, rows in tabs:
+        if heads.get(1) == "jaxmpc solver benchmark" and heads.get(2) == "Section run log" and "section" in header:
+            for r in rows:
+                row = dict(zip(header, r))
+                if row.get("section") == section:
+                    return f"{section} at {row.get('commit', '?')}, {row.get('run started', '?')}"
+    return "–"
 
 
 def _provenance(md: str, title: str, commit: str) -> str:
@@ -123,21 +147,23 @@ def main(argv=None) -> int:
     after = (ROOT / "benchmarks" / "RESULTS.md").read_text(encoding="utf-8")
     from benchmarks import _machine
 
-    fb, fa = dict(figures(before)), figures(after)
+    fb, fa = figures(before), figures(after)
     b, a = args.before, "working tree"
     lines = ["Written by `benchmarks/before_after.py` from `benchmarks/RESULTS.md` at two points: before, the run "
              f"the batched-solver work started from (commit `{args.before}`), and now (the working tree's file). "
              "Do not edit by hand. Each figure is from one run of its benchmark on this 2-core machine, whose speed "
              "varies by a factor of two or more between runs, and the CPU model may differ between them (the "
              "provenance rows), so a ratio of two figures here is indicative only; \"–\" where that run did not "
-             "measure it.", "",
-             "| quantity | before | now |", "| --- | --- | --- |",
+             "measure it. The last column names the solver benchmark's section run that each of its figures "
+             "comes from now (its section run log: the sections are rerun separately).", "",
+             "| quantity | before | now | now from (section, commit, start) |", "| --- | --- | --- | --- |",
              f"| solver benchmark run (commit, date, CPU) | {_provenance(before, 'jaxmpc solver benchmark', b)} | "
-             f"{_provenance(after, 'jaxmpc solver benchmark', a)} |",
+             f"{_provenance(after, 'jaxmpc solver benchmark', a)} | the latest section run |",
              f"| closed-loop benchmark run (commit, date, CPU) | "
              f"{_provenance(before, 'jaxmpc closed-loop benchmark', b)} | "
-             f"{_provenance(after, 'jaxmpc closed-loop benchmark', a)} |"]
-    lines += [f"| {q} | {fb.get(q, '–')} | {v} |" for q, v in fa]
+             f"{_provenance(after, 'jaxmpc closed-loop benchmark', a)} | |"]
+    before_values = {q: v for q, v, _ in fb}
+    lines += [f"| {q} | {before_values.get(q, '–')} | {v} | {_section_run(after, sec)} |" for q, v, sec in fa]
     text = "\n".join(lines)
     _machine.write_section(ROOT / "docs" / "solver.md", "before_after", text)
     print(text)
