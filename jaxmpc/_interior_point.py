@@ -233,6 +233,12 @@ _ENDGAME_THETA = 0.75
 _ENDGAME_COMPLEMENTARITY = 10.0
 # Below this primal infeasibility (scaled units) steps must decrease the barrier objective.
 _THETA_MIN = 1e-4
+# No real row's complementarity s_i λ_i may exceed this multiple of the complementarity tolerance (on
+# top of the average's test; IPOPT tests the largest).  With the average alone a row just outside the
+# active set (slack ~1e-4) could keep a multiplier of 1e-2: its λ ∇g is part of ∇L = 0 here, but a
+# check that takes multipliers only on active rows (benchmarks/kkt.py, the one definition of converged
+# for every solver) sees it as a stationarity error of a few 1e-6 (benchmarks/RESULTS.md, (e)).
+_ROW_COMPLEMENTARITY = 10.0
 # Stationarity is relative to the larger of ‖∇f‖∞ at the iterate and ‖∇f‖∞ at the start
 # over this: IPOPT's gradient-based objective scaling (nlp_scaling_max_gradient = 100)
 # applies the latter.  With no active constraint ∇f → 0, and the first alone would make
@@ -349,9 +355,10 @@ def measures(der: Derivatives, products, lam, state: State, problem: Problem, la
         # J_gᵀλ, which cancel at a solution.  Scale by them, not by their sum.
         scale = jnp.maximum(scale, jnp.maximum(jnp.abs(der.f), jnp.max(jnp.abs(der.jac_g.T @ lam))))
     stat = grad_l_max / scale
-    mu = jnp.sum(jnp.where(con_mask, products, 0.0)) / m
+    real = jnp.where(con_mask, products, 0.0)
+    mu = jnp.sum(real) / m
     tol_v, tol_s, tol_c = options.tolerances(z.dtype)
-    converged = (viol <= tol_v) & (stat <= tol_s) & (mu <= tol_c)
+    converged = (viol <= tol_v) & (stat <= tol_s) & (mu <= tol_c) & (jnp.max(real) <= _ROW_COMPLEMENTARITY * tol_c)
     return Measures(stationarity=stat, violation=viol, complementarity=mu, converged=converged,
                     start_gradient=start_gradient, rows=m, scale=scale, grad_f=grad_f)
 

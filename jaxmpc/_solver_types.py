@@ -50,7 +50,9 @@ class SolverOptions:
         tol_violation: max constraint violation at exit, SI units (m, N).
         tol_stationarity: scaled stationarity ``‖∇_z L‖∞ / max(1, ‖∇_z f‖∞, ‖∇_z f(z_0)‖∞ / 100)``
             (the last: IPOPT's gradient-based objective scaling at the start).
-        tol_complementarity: average complementarity ``sᵀλ / m``.
+        tol_complementarity: average complementarity ``sᵀλ / m``; no row's ``s_i λ_i`` may exceed
+            10 times it (a multiplier left on a row just outside the active set would read as a
+            stationarity error to a check that takes multipliers on active rows only).
         max_slots: force slots (stance foot-stages) S; ``None``: 4·T, which always fits.
         max_footholds: foothold slots (stances begun in the horizon) P; ``None``: 4·T.
         step_fraction: smallest fraction-to-boundary τ (τ = max(τ_min, 1 − μ)).
