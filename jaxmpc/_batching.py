@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-__all__ = ["QUEUE_SLOTS", "Queue", "batch_chunk", "map_batch", "select_members"]
+__all__ = ["QUEUE_SLOTS", "Queue", "batch_chunk", "broadcast_unbatched", "map_batch", "select_members"]
 
 #: Members iterated in lock step by ``chunk="queue"`` (:mod:`jaxmpc._compaction`).  On the CPU a
 #: lock-step iteration costs less per member at a few members than at 64, whose (64, n, n)
@@ -28,6 +28,13 @@ class Queue(NamedTuple):
     """A resolved ``chunk="queue"``: ``slots`` members in lock step, refilled from the batch as they converge."""
 
     slots: int
+
+
+def broadcast_unbatched(axis_size: int, tree, batched):
+    """``tree`` with every leaf that ``batched`` (the same structure of bools) marks unbatched broadcast to a
+    leading ``axis_size`` axis: a ``custom_vmap`` rule's arguments made one batch."""
+    return jax.tree_util.tree_map(lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)),
+                                  tree, batched)
 
 
 def batch_chunk(chunk, batch_size: int) -> int:

@@ -36,6 +36,7 @@ from jax import lax
 from jax.custom_batching import custom_vmap
 
 from jaxmpc import _linalg
+from jaxmpc._batching import broadcast_unbatched
 from jaxmpc._condensed import Derivatives, derivatives
 from jaxmpc._layout import Layout, force_scale, masks, slot_maps
 from jaxmpc._problem import Problem
@@ -233,11 +234,9 @@ _ENDGAME_THETA = 0.75
 _ENDGAME_COMPLEMENTARITY = 10.0
 # Below this primal infeasibility (scaled units) steps must decrease the barrier objective.
 _THETA_MIN = 1e-4
-# No real row's complementarity s_i λ_i may exceed this multiple of the complementarity tolerance (on
-# top of the average's test; IPOPT tests the largest).  With the average alone a row just outside the
-# active set (slack ~1e-4) could keep a multiplier of 1e-2: its λ ∇g is part of ∇L = 0 here, but a
-# check that takes multipliers only on active rows (benchmarks/kkt.py, the one definition of converged
-# for every solver) sees it as a stationarity error of a few 1e-6 (benchmarks/RESULTS.md, (e)).
+# No row's s_i λ_i above this multiple of the complementarity tolerance (IPOPT tests the largest): with the
+# average alone a row just outside the active set kept λ ~ 1e-2, which a check with multipliers on active rows
+# only (benchmarks/kkt.py, every solver's) reads as a stationarity of a few 1e-6 (tests/test_stopping.py).
 _ROW_COMPLEMENTARITY = 10.0
 # Stationarity is relative to the larger of ‖∇f‖∞ at the iterate and ‖∇f‖∞ at the start
 # over this: IPOPT's gradient-based objective scaling (nlp_scaling_max_gradient = 100)
@@ -594,9 +593,7 @@ def iteration(options: SolverOptions, max_iter: int):
 
     @one.def_vmap
     def _batched(axis_size, in_batched, *args):
-        # Members share what is not batched (a problem's constant fields): broadcast it to every member.
-        args = jax.tree_util.tree_map(lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)),
-                                      args, tuple(in_batched))
+        args = broadcast_unbatched(axis_size, args, tuple(in_batched))  # unbatched fields: shared by every member
         out = jax.vmap(lambda st, p, ll, x: step(st, p, ll, options, max_iter, x, branch_free=True))(*args)
         return out, jax.tree_util.tree_map(lambda _: True, out)
 

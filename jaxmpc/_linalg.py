@@ -39,6 +39,8 @@ import jax.numpy as jnp
 from jax import lax
 from jax.custom_batching import custom_vmap
 
+from jaxmpc._batching import broadcast_unbatched
+
 __all__ = ["CholeskyFactor", "cholesky", "cho_solve", "factor", "factorised", "lapack_cho_solve", "lapack_cholesky",
            "solve", "stacked_factor", "stacked_solve", "transposed_product"]
 
@@ -229,10 +231,7 @@ def solve(fac: CholeskyFactor, rhs):
 @solve.def_vmap
 def _solve_vmap(axis_size, in_batched, fac, rhs):
     fac_b, rhs_b = in_batched
-    fac = jax.tree_util.tree_map(
-        lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + x.shape), fac, fac_b)
-    if not rhs_b:
-        rhs = jnp.broadcast_to(rhs, (axis_size,) + rhs.shape)
+    fac, rhs = broadcast_unbatched(axis_size, (fac, rhs), (fac_b, rhs_b))
     if not fac_b.inv_diag:  # factorised outside the batch: rebuild the blocked factor
         fac = jax.vmap(cholesky)(jnp.einsum("bij,bkj->bik", fac.L, fac.L))
     return jax.vmap(cho_solve)(fac, rhs), True
