@@ -324,7 +324,7 @@ class Measures(NamedTuple):
     stationarity: jnp.ndarray  # () scaled ‖∇_z L‖∞
     violation: jnp.ndarray  # () max violation, SI units
     complementarity: jnp.ndarray  # () average complementarity
-    converged: jnp.ndarray  # () bool: all three within tolerance, and every row's s λ within _ROW_COMPLEMENTARITY of it
+    converged: jnp.ndarray  # () bool: all three within tolerance, no row's s λ over _ROW_COMPLEMENTARITY × tolerance
     start_gradient: jnp.ndarray  # () ‖∇f‖∞ at the start / _GRADIENT_SCALE
     rows: jnp.ndarray  # () number of real constraint rows (at least 1)
     scale: jnp.ndarray  # () the stationarity's scale
