@@ -109,19 +109,14 @@ def figures(md: str) -> list[tuple[str, str, str | None]]:
     return out
 
 
-def _section_run(md: str, section: str | None) -> str:
-    """``commit, start`` of ``section``'s run in the solver benchmark's section run log ("" for another script's
-    figure, "–" where the file has no such log or row)."""
-    if section is None:
-        return ""
-    tabs = tables(md)
-    for heads, header, rows in tabs:
+def _section_runs(md: str) -> dict[str, str]:
+    """``section → "section at commit, start"`` from the solver benchmark's section run log (empty without one)."""
+    for heads, header, rows in tables(md):
         if heads.get(1) == "jaxmpc solver benchmark" and heads.get(2) == "Section run log" and "section" in header:
-            for r in rows:
-                row = dict(zip(header, r))
-                if row.get("section") == section:
-                    return f"{section} at {row.get('commit', '?')}, {row.get('run started', '?')}"
-    return "–"
+            runs = (dict(zip(header, r)) for r in rows)
+            return {r["section"]: f"{r['section']} at {r.get('commit', '?')}, {r.get('run started', '?')}"
+                    for r in runs}
+    return {}
 
 
 def _provenance(md: str, title: str, commit: str) -> str:
@@ -163,7 +158,9 @@ def main(argv=None) -> int:
              f"{_provenance(before, 'jaxmpc closed-loop benchmark', b)} | "
              f"{_provenance(after, 'jaxmpc closed-loop benchmark', a)} | |"]
     before_values = {q: v for q, v, _ in fb}
-    lines += [f"| {q} | {before_values.get(q, '–')} | {v} | {_section_run(after, sec)} |" for q, v, sec in fa]
+    runs = _section_runs(after)  # "" for another script's figure, "–" where the log has no such row
+    lines += [f"| {q} | {before_values.get(q, '–')} | {v} | {'' if sec is None else runs.get(sec, '–')} |"
+              for q, v, sec in fa]
     text = "\n".join(lines)
     _machine.write_section(ROOT / "docs" / "solver.md", "before_after", text)
     print(text)

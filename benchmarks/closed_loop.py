@@ -114,17 +114,15 @@ def measure_batch(batch: int, share: bool, chunk: int | None = 1) -> dict:
         spent += t
         if spent > REPEAT_BUDGET_S and len(times) >= 1 and batch >= 256:
             break
-    s = jax.tree_util.tree_map(np.asarray, out.stats)
+    o = outcomes(out.stats)
     times = np.asarray(times)
     med = float(np.median(times))
     res = {
         "batch": batch, "chunk": chunk, "compile_s": compile_s, "first_call_s": first_s, "repeats": len(times),
-        "median_s": med,
-        "min_s": float(times.min()), "max_s": float(times.max()),
-        "robot_s_per_s": batch * DURATION / med, "fallen": int(s.fallen.sum()),
-        "solves": int(s.solves.sum()), "failures": int(s.failures.sum()),
-        "iterations_mean": float(s.iterations.sum() / max(s.solves.sum(), 1)),
-        "max_iterations": int(s.max_iterations.max()),
+        "median_s": med, "min_s": float(times.min()), "max_s": float(times.max()),
+        "robot_s_per_s": batch * DURATION / med, "fallen": o["fallen"], "solves": o["solves"],
+        "failures": o["failures"], "iterations_mean": o["iterations"] / max(o["solves"], 1),
+        "max_iterations": o["max_iterations"],
     }
     if share:
         # The same loop with the solver capped at 0 iterations: each solve then costs one
@@ -152,8 +150,9 @@ def measure_batch(batch: int, share: bool, chunk: int | None = 1) -> dict:
     return res
 
 
-def _outcomes(stats) -> dict:
-    """A batch's loop outcomes as sums and maxima (so that processes' parts add up)."""
+def outcomes(stats) -> dict:
+    """A batch's loop outcomes (``RolloutStats``) as sums and maxima, so that processes' parts add up
+    (:func:`_merged`); ``benchmarks/sqp.py`` reads its rows from it too."""
     s = {k: np.asarray(v) for k, v in stats._asdict().items()}
     return {"rollouts": int(s["fallen"].size), "fallen": int(s["fallen"].sum()), "solves": int(s["solves"].sum()),
             "failures": int(s["failures"].sum()), "iterations": float(s["iterations"].sum()),
@@ -164,7 +163,7 @@ def _outcomes(stats) -> dict:
 
 
 def _merged(parts: list[dict]) -> dict:
-    """:func:`_outcomes` of several processes as one batch's."""
+    """:func:`outcomes` of several processes as one batch's."""
     most = ("max_iterations", "roll", "pitch")
     return {k: (max if k in most else sum)(p[k] for p in parts) for k in parts[0]}
 
@@ -191,7 +190,7 @@ def _two_process_worker(core, batch, members, repeats, variant, conn):
     assert conn.recv() == "go"
     for _ in range(repeats):
         out = jax.block_until_ready(closed_loop_batch_jit(scenario, config=config, chunk=1))
-    conn.send(_outcomes(out.stats))
+    conn.send(outcomes(out.stats))
 
 
 def measure_two_processes(batch: int, repeats: int = 2, processes: int = 2, variant: int = 0) -> dict:

@@ -62,7 +62,7 @@ def closed_loop_rows(batch: int):
     import jax
 
     import jaxmpc
-    from benchmarks.closed_loop import sweep
+    from benchmarks.closed_loop import outcomes, sweep
     from jaxmpc._experiments import closed_loop_batch_jit, prepare
 
     base = sweep(batch)
@@ -82,17 +82,16 @@ def closed_loop_rows(batch: int):
         log(f"closed loop: round {r + 1}/{ROUNDS} done")
     rows = []
     for run in runs:
-        s = jax.tree_util.tree_map(np.asarray, run["out"].stats)
+        o = outcomes(run["out"].stats)
         times = np.asarray(run["times"])
-        samples = max(int(s.samples.sum()), 1)
+        samples = max(o["samples"], 1)
         rows.append(dict(
             label=run["label"], first=run["first"], median=float(np.median(times)), lo=float(times.min()),
-            hi=float(times.max()), robot=batch * DURATION / float(np.median(times)), fallen=int(s.fallen.sum()),
-            solves=int(s.solves.sum()), unconverged=int(s.failures.sum()),
-            iterations=float(s.iterations.sum() / max(s.solves.sum(), 1)), max_iterations=int(s.max_iterations.max()),
-            speed=float(s.speed_error.sum() / samples), velocity=float(s.velocity_error.sum() / samples),
-            tracking=float(np.mean(s.tracking_cost)), roll=float(np.max(s.max_abs_roll)),
-            pitch=float(np.max(s.max_abs_pitch)), reach=int(s.reach_events.sum())))
+            hi=float(times.max()), robot=batch * DURATION / float(np.median(times)), fallen=o["fallen"],
+            solves=o["solves"], unconverged=o["failures"], iterations=o["iterations"] / max(o["solves"], 1),
+            max_iterations=o["max_iterations"], speed=o["speed_error"] / samples,
+            velocity=o["velocity_error"] / samples, tracking=o["tracking"] / max(o["rollouts"], 1), roll=o["roll"],
+            pitch=o["pitch"], reach=o["reach"]))
     return rows
 
 
