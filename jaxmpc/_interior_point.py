@@ -229,9 +229,12 @@ _EXACT_MAX_BACKTRACK = 3
 # steps towards the optimum IPOPT reached in 16–29.  There the blend
 # H_gn + θ(H_dyn + P) + (1 − θ)δI (NewtonMatrices.blend) with θ = _ENDGAME_THETA keeps most
 # of the dynamics curvature and is taken where it factorises (benchmarks/iterations.py,
-# "no end-game blend" against "default").
+# "no end-game blend" against "default").  A blend direction whose fraction-to-boundary step is below
+# _BLEND_MIN_STEP gives way to Gauss–Newton: a barely positive definite blend gave directions of ~1e6
+# that could move ~1e-7 of the way, and bound problems alternated such steps with recoveries until the cap.
 _ENDGAME_THETA = 0.75
 _ENDGAME_COMPLEMENTARITY = 10.0
+_BLEND_MIN_STEP = 0.01
 # Below this primal infeasibility (scaled units) steps must decrease the barrier objective.
 _THETA_MIN = 1e-4
 # No row's s_i λ_i above this multiple of the complementarity tolerance (IPOPT tests the largest): with the
@@ -369,10 +372,9 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
     ``branch_free``: the same iterate computed with the same work whatever the
     data (for batches in lock step, :mod:`jaxmpc._compaction`): the exact, the
     end-game blend and the Gauss–Newton matrices factorised in one LAPACK call,
-    both directions (exact, fallback) as one pair, every
-    line-search candidate of both evaluated together, and the choice between
-    them made by selection.  Otherwise real branches skip what is not needed
-    (one problem at a time).
+    their three directions as one stack, every line-search candidate of two
+    (exact, fallback) evaluated together, and the choices made by selection.
+    Otherwise real branches skip what is not needed (one problem at a time).
     """
     z, s, lam = state.z, state.s, state.lam
     var_mask, con_mask = masks(lay)
@@ -443,16 +445,15 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
         trio = _linalg.stacked_factor(jnp.stack([mats.exact(), mats.blend(_ENDGAME_THETA), mats.gauss_newton()]))
         ok = _linalg.factorised(trio)
         exact_ok = ok[0]
-        late = ~exact_ok & near_end & ok[1]  # the branched fallback's choice
-        pair = jax.tree_util.tree_map(lambda a: jnp.stack([a[0], jnp.where(late, a[1], a[2])]), trio)
-        dirs = jax.vmap(lambda f: direction(f, _linalg.stacked_solve))(pair)
+        three = jax.vmap(lambda f: direction(f, _linalg.stacked_solve))(trio)
+        late = ~exact_ok & near_end & ok[1] & (three.primal_step[1] >= _BLEND_MIN_STEP)  # the branched fallback's
+        dirs = jax.tree_util.tree_map(lambda a: jnp.stack([a[0], jnp.where(late, a[1], a[2])]), three)
         ks = jax.vmap(ladder)(dirs)
-        first = lambda t: jax.tree_util.tree_map(lambda a: a[0], t)  # noqa: E731
-        second = lambda t: jax.tree_util.tree_map(lambda a: a[1], t)  # noqa: E731
+        at = lambda t, i: jax.tree_util.tree_map(lambda a: a[i], t)  # noqa: E731
         # The selections of the branched version below, as arithmetic.
-        d_exact, k_exact = first(dirs), ks[0]
+        d_exact, k_exact = at(dirs, 0), ks[0]
         d, k_ls, exact = _choose(exact_ok, _exact_is_good(exact_ok, d_exact, k_exact), d_exact, k_exact,
-                                 second(dirs), ks[1])
+                                 at(dirs, 1), ks[1])
     elif options.unrolled:  # reverse-differentiated: all candidates at once
         L, exact = _factor_differentiable(newton_matrices(der, s, lam, var_mask, prox), s.dtype, near_end)
         d = direction(L, _linalg.cho_solve)
@@ -462,11 +463,8 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
         f_exact = _linalg.factor(mats.exact())
         exact_ok = _linalg.factorised(f_exact)
 
-        def along(factor):
-            def search(_):
-                d_f = direction(factor(), _linalg.solve)
-                return d_f, line_search(d_f)
-            return search
+        def searched(d_f):
+            return d_f, line_search(d_f)
 
         def skipped(_):
             zero = jnp.zeros((), z.dtype)
@@ -483,22 +481,24 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
         # The iteration that finds the iterate converged (or the cap reached) only measures:
         # advance keeps the iterate, so it computes no direction.
         last = meas.converged | (state.k >= max_iter)
-        d_exact, k_exact = lax.cond(exact_ok & ~last, along(lambda: f_exact), skipped, None)
+        d_exact, k_exact = lax.cond(exact_ok & ~last, lambda _: searched(direction(f_exact, _linalg.solve)), skipped,
+                                    None)
         good = _exact_is_good(exact_ok, d_exact, k_exact)
-        # In the end game the fallback is the blend of NewtonMatrices where it factorises.
+        # In the end game the fallback is the blend of NewtonMatrices where it factorises and its direction can
+        # move (_BLEND_MIN_STEP), else Gauss–Newton.
         end_game = ~exact_ok & near_end
 
-        def fallback():
-            def gauss_newton(_):
-                return _linalg.factor(mats.gauss_newton())
+        def gauss_newton(_):
+            return direction(_linalg.factor(mats.gauss_newton()), _linalg.solve)
 
-            def blended(_):
-                f_blend = _linalg.factor(mats.blend(_ENDGAME_THETA))
-                return lax.cond(_linalg.factorised(f_blend), lambda _: f_blend, gauss_newton, None)
+        def blended(_):
+            f_blend = _linalg.factor(mats.blend(_ENDGAME_THETA))
+            d_b = direction(f_blend, _linalg.solve)  # NaN where the blend does not factorise: not taken
+            moves = _linalg.factorised(f_blend) & (d_b.primal_step >= _BLEND_MIN_STEP)
+            return lax.cond(moves, lambda _: d_b, gauss_newton, None)
 
-            return lax.cond(end_game, blended, gauss_newton, None)
-
-        d_gn, k_gn = lax.cond(good | last, skipped, along(fallback), None)
+        d_gn, k_gn = lax.cond(good | last, skipped, lambda _: searched(lax.cond(end_game, blended, gauss_newton, None)),
+                              None)
         d, k_ls, exact = _choose(exact_ok, good, d_exact, k_exact, d_gn, k_gn)
     dz, ds, dl, ap, ad = d.dz, d.ds, d.dl, d.primal_step, d.dual_step
     ap = ap * _BACKTRACK ** k_ls.astype(z.dtype)
