@@ -23,9 +23,11 @@ Compile: ``lower(...).compile()`` of the row's program, timed on its own
 before the first call (tracing, lowering and XLA's compile).
 
 Two processes: the largest batch split over two processes pinned to one core
-each, for the default solver and for the SQP mode's capped variants
-(``benchmarks/sqp.py``; warm from the shifted plan, the plan of the last
-iterate used whatever its status), with the loop's outcomes beside each.
+each, for the default solver, for the interior point warm-started from the
+shifted plan and its multipliers (``seed="warm_dual"``), and for the SQP
+mode's capped variants (``benchmarks/sqp.py``; warm from the shifted plan,
+the plan of the last iterate used whatever its status), with the loop's
+outcomes beside each.
 """
 
 from __future__ import annotations
@@ -49,14 +51,18 @@ FULL_BATCHES = (1, 4, 16, 64, 256, 1024)
 QUICK_BATCHES = (1, 4, 16)
 SHARE_MAX_BATCH = 256  # the zero-iteration run for the solver share is skipped above this batch
 VMAP_MAX_BATCH = 64  # whole-batch vmap rows, for comparison (slower on the CPU; minutes per call above this)
-TARGET = 200.0  # robot-s/s (issue: 1,000 rollouts of 10 s in under a minute)
+# robot-s/s: the batched solver's target (10 s pushed trots, batch 1,024); the first closed-loop target was 200
+# (1,000 rollouts of 10 s in under a minute).
+TARGET = 1000.0
 MAX_REPEATS = 5
 REPEAT_BUDGET_S = 120.0  # stop repeating a batch size once this much time has been spent on it
 # Solver variants of the two-process run: (label, LoopConfig fields, SolverOptions fields).  The default
-# first; then the SQP mode capped at 2 iterations and at 1 (a real-time iteration), the fast options of
-# docs/solver.md, whose closed-loop outcomes are reported beside their speed.
+# first; the interior point warm-started from the shifted plan and its multipliers; then the SQP mode capped
+# at 2 iterations and at 1 (a real-time iteration), the fast options of docs/solver.md, whose closed-loop
+# outcomes are reported beside their speed.
 TWO_PROCESS_VARIANTS = (
     ("interior point, case-D seed (the default)", {}, {}),
+    ("interior point, primal-dual warm start", dict(seed="warm_dual"), {}),
     ("SQP, 2 iterations, warm", dict(seed="warm", on_failure="iterate"), dict(method="sqp", max_iterations=2)),
     ("SQP, real-time iteration (1), warm", dict(seed="warm", on_failure="iterate"),
      dict(method="sqp", max_iterations=1)),
@@ -253,7 +259,8 @@ def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, sta
         "**QUICK RUN — small batches only; not the project's reported figures.**\n" if quick else "",
         machine_table(info).rstrip(), "",
         "## Robot-seconds per wall second", "",
-        f"Target: ≥ {TARGET:g} robot-s/s (1,000 rollouts of 10 s in under a minute).", "",
+        f"Target: ≥ {TARGET:,.0f} robot-s/s at batch 1,024 (1,024 rollouts of 10 s in about 10 s); the first "
+        "closed-loop target was 200 (1,000 rollouts in under a minute).", "",
         "The truth model and problem building are vmapped over the batch; each phase's solves run one after "
         "another (`lax.map`, chunk 1: the default of `simulate_batch` on the CPU, each solve stopping at its own "
         "iteration count) or all vmapped (chunk = batch: every solve runs as long as the slowest).", "",
