@@ -446,7 +446,7 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
         ok = _linalg.factorised(trio)
         exact_ok = ok[0]
         three = jax.vmap(lambda f: direction(f, _linalg.stacked_solve))(trio)
-        late = ~exact_ok & near_end & ok[1] & (three.primal_step[1] >= _BLEND_MIN_STEP)  # the branched fallback's
+        late = ~exact_ok & near_end & ok[1] & (three.primal_step[1] >= _BLEND_MIN_STEP)  # as branched, below
         dirs = jax.tree_util.tree_map(lambda a: jnp.stack([a[0], jnp.where(late, a[1], a[2])]), three)
         ks = jax.vmap(ladder)(dirs)
         at = lambda t, i: jax.tree_util.tree_map(lambda a: a[i], t)  # noqa: E731
