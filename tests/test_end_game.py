@@ -18,8 +18,9 @@ Tolerances:
         objectives agreed to 1.2e-8 relative (measured: jaxmpc 26 iterations,
         IPOPT 16), 1e-6 leaves margin for either's stopping point while
         failing on another local optimum; the crawling iterate ends 1.6e-3
-        above at the cap of 50; for seed 20602 the cap stops 3.1e-2 above
-        (measured: 29 iterations with the step test).
+        above at the cap of 50. Seed 20602: 4.7e-8 apart (jaxmpc 29
+        iterations with the step test, IPOPT 24); without the step test
+        the cap stops 3.1e-2 above.
 """
 
 import pathlib
