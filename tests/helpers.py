@@ -1,4 +1,4 @@
-"""Shared test helpers: tree comparison and central finite differences."""
+"""Shared test helpers: tree comparison, central finite differences, and solves traced afresh."""
 
 from __future__ import annotations
 
@@ -31,3 +31,13 @@ def central_difference(fn, x, *, eps: float | None = None):
         e = jnp.zeros_like(flat).at[k].set(h)
         grad[k] = (float(fn((flat + e).reshape(x.shape))) - float(fn((flat - e).reshape(x.shape)))) / (2 * h)
     return grad.reshape(x.shape)
+
+
+def solve_traced_afresh(problem):
+    """``jaxmpc.solve`` of one problem (slots sized tightly) under a new jit: a test that patches one of
+    ``jaxmpc._interior_point``'s module constants sees it, since they are read when the solver is traced."""
+    import jaxmpc
+
+    slots, holds = jaxmpc.required_sizes(problem)
+    options = jaxmpc.SolverOptions(max_slots=slots, max_footholds=holds)
+    return jax.jit(lambda p: jaxmpc.solve(p, options))(problem)

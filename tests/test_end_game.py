@@ -33,6 +33,8 @@ import pytest
 import jaxmpc
 from jaxmpc import _interior_point
 
+from helpers import solve_traced_afresh
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # benchmarks/ is a source folder, not an installed package
     sys.path.insert(0, str(ROOT))
@@ -40,23 +42,16 @@ if str(ROOT) not in sys.path:  # benchmarks/ is a source folder, not an installe
 OBJ_RTOL = 1e-6
 
 
-def _solve(problem, options):
-    # A fresh jit per call: the module constant is read when the solver is traced.
-    return jax.jit(lambda p: jaxmpc.solve(p, options))(problem)
-
-
 def _converges_to_ipopt_unless(monkeypatch, p, constant, value):
     """``p`` converges to IPOPT's optimum; with ``_interior_point.<constant> = value`` it reaches the cap above it."""
     peers = pytest.importorskip("benchmarks.peers")
-    slots, holds = jaxmpc.required_sizes(p)
-    options = jaxmpc.SolverOptions(max_slots=slots, max_footholds=holds)
-    sol = _solve(p, options)
+    sol = solve_traced_afresh(p)
     assert int(sol.status) == jaxmpc.Status.SUCCESS, (int(sol.status), int(sol.iterations))
     ref = peers.solve_ipopt(jax.tree_util.tree_map(np.asarray, p))
     assert ref.success
     np.testing.assert_allclose(float(sol.objective), ref.objective, rtol=OBJ_RTOL)
     monkeypatch.setattr(_interior_point, constant, value)
-    without = _solve(p, options)
+    without = solve_traced_afresh(p)
     assert int(without.status) == jaxmpc.Status.MAX_ITERATIONS
     assert float(without.objective) > ref.objective * (1 + 100 * OBJ_RTOL)
 

@@ -24,6 +24,8 @@ import pytest
 import jaxmpc
 from jaxmpc import _interior_point
 
+from helpers import solve_traced_afresh
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # benchmarks/ is a source folder, not an installed package
     sys.path.insert(0, str(ROOT))
@@ -35,24 +37,17 @@ def _problem():
                                    n_phases=2, divisions=4)
 
 
-def _solve(problem):
-    # A fresh jit per call: the module constant is read when the solver is traced.
-    slots, holds = jaxmpc.required_sizes(problem)
-    options = jaxmpc.SolverOptions(max_slots=slots, max_footholds=holds)
-    return jax.jit(lambda p: jaxmpc.solve(p, options))(problem)
-
-
 def test_a_converged_solve_passes_the_external_kkt_check(monkeypatch):
     kkt = pytest.importorskip("benchmarks.kkt")
     p = _problem()
-    sol = _solve(p)
+    sol = solve_traced_afresh(p)
     assert int(sol.status) == jaxmpc.Status.SUCCESS
     check = kkt.check(jax.tree_util.tree_map(np.asarray, p), np.asarray(sol.X), np.asarray(sol.U))
     assert check.converged, (check.violation, check.stationarity)
     # With the average complementarity alone the same solve stops one iteration earlier, reports
     # SUCCESS, and fails the external check.
     monkeypatch.setattr(_interior_point, "_ROW_COMPLEMENTARITY", float("inf"))
-    early = _solve(p)
+    early = solve_traced_afresh(p)
     assert int(early.status) == jaxmpc.Status.SUCCESS
     assert int(early.iterations) < int(sol.iterations)
     loose = kkt.check(jax.tree_util.tree_map(np.asarray, p), np.asarray(early.X), np.asarray(early.U))
