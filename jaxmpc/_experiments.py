@@ -16,18 +16,20 @@ import time as _time
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 import numpy as np
 
 from jaxmpc._batching import batch_chunk
 from jaxmpc._executables import call
 from jaxmpc._gaits import GaitTable, horizon
 from jaxmpc._layout import required_sizes
-from jaxmpc._loop import build_phase_problem, closed_loop, closed_loop_batch, finish_loop, initial_guess, run_phases, \
-    shift_plan, stages_in_first_phase, start_loop
+from jaxmpc._loop import build_phase_problem, closed_loop, closed_loop_batch, finish_loop, run_phases, start_loop
 from jaxmpc._params import Params, Weights
 from jaxmpc._problem import build_problem_traced
 from jaxmpc._scenario import TIME_TOL, LoopConfig, PhaseRecord, Rollout, Scenario, normalise_scenario, \
     validate_scenario
+from jaxmpc._seeds import empty_cycle, from_cycle, initial_guess, remember, shift_plan, stages_in_first_phase, \
+    with_multipliers
 from jaxmpc._solver import solve_jit
 from jaxmpc._solver_types import Guess
 from jaxmpc._validation import check_choice, check_type, is_traced
@@ -333,8 +335,23 @@ def replay_problems(scenario: Scenario, log: PhaseRecord, config: LoopConfig):
                  reach_multiplier=previous(log.plan_reach_multiplier, jnp.nan))
     prev_phase = jnp.concatenate([log.phase[:1], log.phase[:-1]])
     has_prev = jnp.arange(n) > 0
-    return jax.vmap(one)(log.measured, log.footholds, log.phase, log.time, log.yaw_desired, prev, prev_phase,
-                         has_prev)
+    problems, seeds = jax.vmap(one)(log.measured, log.footholds, log.phase, log.time, log.yaw_desired, prev,
+                                    prev_phase, has_prev)
+    if config.seed != "cycle":
+        return problems, seeds
+
+    # "cycle": the loop's memory of the last solution at each gait phase, replayed in order.
+    def remembered(by_phase, a):
+        problem, fallback, phase, running, plan, failed = a
+        seed = from_cycle(by_phase, phase, problem, fallback)
+        new = remember(by_phase, phase, problem, plan, ~failed)
+        return jax.tree_util.tree_map(lambda x, y: jnp.where(running, x, y), new, by_phase), seed
+
+    plans = Guess(X=log.plan_X, U=log.plan_U, friction_multiplier=log.plan_friction_multiplier,
+                  reach_multiplier=log.plan_reach_multiplier)
+    start = empty_cycle(log.plan_U.shape[1], log.plan_U.dtype, config)
+    _, seeds = lax.scan(remembered, start, (problems, seeds, log.phase, log.running, plans, log.failed))
+    return problems, seeds
 
 
 _replay_jit = jax.jit(replay_problems, static_argnames=("config",))
@@ -355,9 +372,9 @@ def time_solves(scenario: Scenario, rollout: Rollout, config: LoopConfig, *, rep
     log = rollout.log
     if log is None or log.plan_X is None:
         raise ValueError("time_solves needs a rollout simulated with log='full' and log_plans=True")
-    if config.seed == "warm_dual" and log.plan_friction_multiplier is None:
-        raise ValueError("time_solves with seed='warm_dual' needs the plans' multipliers in the log: simulate "
-                         "the rollout with the same config (seed='warm_dual', log_plans=True)")
+    if with_multipliers(config) and log.plan_friction_multiplier is None:
+        raise ValueError(f"time_solves with seed={config.seed!r} needs the plans' multipliers in the log: simulate "
+                         f"the rollout with the same config (seed={config.seed!r}, log_plans=True)")
     problems, guesses = _replay_jit(scenario, log, config=config)
     running = np.flatnonzero(np.asarray(log.running))
     items = [(jax.tree_util.tree_map(lambda x: x[i], problems), jax.tree_util.tree_map(lambda x: x[i], guesses))

@@ -7,8 +7,9 @@ At the start of every gait phase the controller
 2. builds the horizon problem (the next N phases, K divisions per stance
    phase) with the commands sampled at the stage midpoints and the desired
    yaw continued from the previous solve's desired yaw (SPEC §5);
-3. solves it from the configured seed (Table III cases A–D, or the previous
-   plan shifted by one phase);
+3. solves it from the configured seed (:mod:`jaxmpc._seeds`: Table III cases
+   A–D, the previous plan shifted by one phase, or the solution at the same
+   gait phase one cycle earlier);
 4. applies any push that is due (SPEC §2: right after the solve, so the phase
    in progress runs a plan that did not know of it);
 5. runs the first phase of the plan on the truth model: feet touching down now
@@ -42,7 +43,6 @@ nothing it computes can turn the rest of the batch into NaN.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any, NamedTuple
 
 import jax
@@ -51,16 +51,18 @@ from jax import lax
 
 from jaxmpc._batching import Queue, map_batch, select_members
 from jaxmpc._gaits import GaitTable, horizon
-from jaxmpc._params import Weights, hip_offsets
-from jaxmpc._problem import Problem, build_problem_traced, seed_guess
+from jaxmpc._params import hip_offsets
+from jaxmpc._problem import Problem, build_problem_traced
 from jaxmpc._rotations import rot_to_euler, rotate_xy, safe_norm
 from jaxmpc._scenario import TIME_TOL, LoopConfig, PhaseRecord, Rollout, RolloutStats, Scenario
+from jaxmpc._seeds import (CyclePlans, effective_weights, empty_cycle, empty_plan, from_cycle, initial_guess,
+                           reference_plan, remember, shift_plan, stages_in_first_phase, with_multipliers)
 from jaxmpc._simulator import TruthState, apply_push, measure, simulate_division
 from jaxmpc._solver import idle_solution, solve, solve_batch
 from jaxmpc._solver_types import Guess, Solution, Status
 
-__all__ = ["PhaseSolve", "build_phase_problem", "closed_loop", "closed_loop_batch", "finish_loop", "initial_guess",
-           "interp", "reference_plan", "run_phases", "shift_plan", "stages_in_first_phase", "start_loop"]
+__all__ = ["PhaseSolve", "build_phase_problem", "closed_loop", "closed_loop_batch", "finish_loop", "interp",
+           "run_phases", "start_loop"]
 
 Array = jax.Array
 
@@ -88,70 +90,6 @@ def _phase_time(table: GaitTable, cycle, phase):
     return cycle * jnp.asarray(table.period) + jnp.asarray(table.start)[phase]
 
 
-def _effective_weights(weights: Weights, seed: str) -> Weights:
-    if seed in ("A", "B", "C"):  # Table III: R = 0 in cases A–C
-        return dataclasses.replace(weights, R=jnp.zeros_like(jnp.asarray(weights.R)))
-    return weights
-
-
-def stages_in_first_phase(hz):
-    return jnp.sum(hz.horizon_phase == 0).astype(jnp.int32)
-
-
-def shift_plan(plan: Guess, n0) -> Guess:
-    """Move a plan's stages (and its multipliers, if it has any) forward by ``n0``: the phase just run."""
-    T = plan.U.shape[0]
-    src = jnp.clip(jnp.arange(T) + n0, 0, T - 1)
-    src_x = jnp.clip(jnp.arange(T + 1) + n0, 0, T)
-    stage = lambda a: None if a is None else a[src]  # noqa: E731
-    return Guess(X=plan.X[src_x], U=plan.U[src], friction_multiplier=stage(plan.friction_multiplier),
-                 reach_multiplier=stage(plan.reach_multiplier))
-
-
-def reference_plan(problem: Problem) -> Guess:
-    """The reference policy as a plan: states at x_d (x̂_0 measured), inputs u_ref."""
-    return Guess(X=problem.xd.at[0].set(problem.x0), U=problem.uref)
-
-
-def initial_guess(problem: Problem, hz, config: LoopConfig, shifted: Guess, has_prev):
-    """The solver seed of ``config.seed`` (a :class:`Guess`)."""
-    seed = config.seed
-    if seed == "A":
-        return Guess(*seed_guess(problem, forces=False, footholds=False))
-    if seed == "B":
-        return Guess(*seed_guess(problem, forces=True, footholds=False))
-    ref = reference_plan(problem)
-    if seed in ("C", "D"):
-        return ref
-    # warm: stages of the horizon's first N-1 phases come from the previous
-    # plan (one phase later in it); the newly entering phase and the first
-    # solve use case D.  The stages kept are the same gait phases as in the
-    # previous horizon, so their stance feet, and with them the rows of (23)–(24)
-    # whose multipliers "warm_dual" carries over, are the same too.
-    keep = has_prev & (hz.horizon_phase >= 0) & (hz.horizon_phase < config.n_phases - 1)
-    keep_x = jnp.concatenate([keep, jnp.zeros(1, bool)])
-    X = jnp.where(keep_x[:, None], shifted.X, ref.X)
-    U = jnp.where(keep[:, None], shifted.U, ref.U)
-    if seed == "warm":
-        return Guess(X=X, U=U)
-    # The entering phase's rows have no multiplier to carry over.  They start as rows presumed
-    # inactive (0, which the interior point lifts to its warm floor), not at a cold start's
-    # solution-sized 100 and 300: in a gait most rows are inactive, and those rows' large s λ
-    # would set the average complementarity the barrier comes down from again, as if cold
-    # (benchmarks/closed_loop.py, "primal-dual warm start").  The first solve, and one after a
-    # fallback (whose plan has no multipliers), start their rows cold: NaN.
-    carried = jnp.any(jnp.isfinite(shifted.reach_multiplier))
-    entering = has_prev & carried & (hz.horizon_phase == config.n_phases - 1)
-
-    def rows(prev):
-        """Per-stage choices broadcast over a multiplier array's trailing (foot, row) axes."""
-        per_stage = lambda a: a.reshape(a.shape + (1,) * (prev.ndim - 1))  # noqa: E731
-        return jnp.where(per_stage(keep), prev, jnp.where(per_stage(entering), 0.0, jnp.nan))
-
-    return Guess(X=X, U=U, friction_multiplier=rows(shifted.friction_multiplier),
-                 reach_multiplier=rows(shifted.reach_multiplier))
-
-
 def build_phase_problem(measured, footholds, table, phase, t, yaw_d, scenario: Scenario, config: LoopConfig):
     """The horizon problem at a phase start and its horizon."""
     hz = horizon(table, phase, n_phases=config.n_phases, divisions=config.divisions)
@@ -159,7 +97,7 @@ def build_phase_problem(measured, footholds, table, phase, t, yaw_d, scenario: S
     nodes = hz.t_nodes.astype(dtype)
     stage_t = t + 0.5 * (nodes[:-1] + nodes[1:])  # midpoints: exact integral of a linear ramp
     cmds = interp(stage_t, scenario.commands.times, scenario.commands.values).astype(dtype)
-    weights = _effective_weights(scenario.weights, config.seed)
+    weights = effective_weights(scenario.weights, config.seed)
     problem = build_problem_traced(measured, footholds, table, phase, cmds, yaw_d, scenario.model, weights,
                                    n_phases=config.n_phases, divisions=config.divisions)
     return problem, hz
@@ -209,7 +147,7 @@ def _phase_plan(sol: Solution, problem: Problem, config: LoopConfig) -> PhaseSol
     use = ~failed if config.on_failure == "reference" else finite
     ref = reference_plan(problem)
     plan = Guess(X=jnp.where(use, sol.X, ref.X), U=jnp.where(use, sol.U, ref.U))
-    if config.seed == "warm_dual":  # the multipliers seed the next solve; after a fallback it has none
+    if with_multipliers(config):  # the multipliers seed the next solve; after a fallback it has none
         plan = plan._replace(friction_multiplier=jnp.where(use, sol.friction_multiplier, jnp.nan),
                              reach_multiplier=jnp.where(use, sol.reach_multiplier, jnp.nan))
     return PhaseSolve(solution=sol, plan=plan, failed=failed)
@@ -226,6 +164,7 @@ class _Carry(NamedTuple):
     yaw_prev: Array  # () last measured (unwrapped) yaw
     yaw_d: Array  # () desired yaw at the next solve
     shifted: Guess  # previous applied plan shifted by one phase
+    by_phase: CyclePlans | None  # seed "cycle": the last solution at each gait phase
     has_prev: Array  # () bool
     pushed: Array  # (P,) bool
     # accumulated
@@ -351,6 +290,8 @@ def _before_solve(carry: _Carry, scenario: Scenario, config: LoopConfig) -> _Pre
     feet_solve = jnp.where(running, carry.footholds, feet_solve)
     problem, hz = build_phase_problem(x_solve, feet_solve, table, carry.phase, t, carry.yaw_d, scenario, config)
     init = initial_guess(problem, hz, config, carry.shifted, carry.has_prev)
+    if config.seed == "cycle":
+        init = from_cycle(carry.by_phase, carry.phase, problem, init)
     return _PreSolve(t=t, running=running, measured=measured, problem=problem, init=init, hz=hz,
                      n_first=stages_in_first_phase(hz))
 
@@ -419,6 +360,9 @@ def _after_solve(carry: _Carry, scenario: Scenario, config: LoopConfig, pre: _Pr
         yaw_prev=keep(measured[5], carry.yaw_prev),
         yaw_d=keep(problem.xd[n_first, 5], carry.yaw_d),
         shifted=jax.tree_util.tree_map(keep, shift_plan(plan, n_first), carry.shifted),
+        by_phase=(None if carry.by_phase is None else
+                  jax.tree_util.tree_map(keep, remember(carry.by_phase, carry.phase, problem, plan, ~failed),
+                                         carry.by_phase)),
         has_prev=carry.has_prev | running,
         pushed=pushed,
         stats=stats,
@@ -489,15 +433,6 @@ def _outputs(record, config: LoopConfig):
     return log, saved
 
 
-def _empty_plan(T, dtype, config: LoopConfig) -> Guess:
-    """The carry's plan before the first solve (unused: ``has_prev`` is False), shaped as the loop's plans."""
-    plan = Guess(X=jnp.zeros((T + 1, 12), dtype), U=jnp.zeros((T, 24), dtype))
-    if config.seed == "warm_dual":
-        plan = plan._replace(friction_multiplier=jnp.full((T, 4, 4), jnp.nan, dtype),
-                             reach_multiplier=jnp.full((T, 4), jnp.nan, dtype))
-    return plan
-
-
 def _initial_carry(scenario: Scenario, config: LoopConfig) -> _Carry:
     state = _initial_truth(scenario)
     dtype = state.p.dtype
@@ -510,7 +445,8 @@ def _initial_carry(scenario: Scenario, config: LoopConfig) -> _Carry:
         phase=jnp.zeros((), jnp.int32),
         yaw_prev=yaw0,
         yaw_d=yaw0,
-        shifted=_empty_plan(T, dtype, config),
+        shifted=empty_plan(T, dtype, config),
+        by_phase=empty_cycle(T, dtype, config) if config.seed == "cycle" else None,
         has_prev=jnp.zeros((), bool),
         pushed=jnp.zeros(jnp.shape(scenario.pushes.times), bool),
         stats=_initial_stats(dtype),

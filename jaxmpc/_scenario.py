@@ -33,8 +33,11 @@ Array = jax.Array
 #: scenario's R), ``"warm"``: the previous plan shifted by one phase (case D
 #: for the first solve and for the newly entering phase), or ``"warm_dual"``:
 #: the same with the previous solution's multipliers of (23)–(24) (a
-#: primal–dual warm start; the entering phase's rows start as inactive ones).
-SEEDS = ("A", "B", "C", "D", "warm", "warm_dual")
+#: primal–dual warm start; the entering phase's rows start as inactive ones),
+#: or ``"cycle"``: the solution at the same gait phase one gait cycle earlier
+#: with its multipliers, moved to the new measurement (``"warm_dual"`` where
+#: there is none).  See :mod:`jaxmpc._seeds`.
+SEEDS = ("A", "B", "C", "D", "warm", "warm_dual", "cycle")
 LOGS = ("full", "summary")
 FAILURE_MODES = ("reference", "iterate")
 # Push and end-of-run times closer than this to a phase start count as at it.
@@ -72,7 +75,7 @@ class LoopConfig:
             ``"summary"`` (only :class:`RolloutStats`, the final state and
             ``save_fn``'s output: nothing of size ``n`` is kept).
         log_plans: with ``log="full"``, also keep every applied plan (X, U;
-            with ``seed="warm_dual"`` its multipliers too).
+            with ``seed="warm_dual"`` or ``"cycle"`` its multipliers too).
         save_fn: optional ``fn(record: PhaseRecord) -> pytree`` evaluated at
             every phase; its outputs are stacked into ``Rollout.saved``
             (diffrax's ``SaveAt(fn=…)``).  Must be hashable (a module-level
@@ -229,7 +232,7 @@ class PhaseRecord(NamedTuple):
         speed_error: (K,) ``‖v_xy‖ − ‖v_d,xy‖`` at the division ends, m/s.
         reach_events: (K,) int32 stance feet cut off by reach.
         fallen: (K,) bool, fallen by the division end.
-    Per phase, with ``seed="warm_dual"`` and ``log_plans`` (None otherwise):
+    Per phase, with ``seed="warm_dual"`` or ``"cycle"`` and ``log_plans`` (None otherwise):
         plan_friction_multiplier: (T, 4, 4) the plan's multipliers of (24)
             (NaN after a failed solve: the next seed has none).
         plan_reach_multiplier: (T, 4) the plan's multipliers of (23).

@@ -44,7 +44,9 @@ import pytest
 from helpers import central_difference, tree_allclose
 from jaxmpc._experiments import _replay_jit, closed_loop_jit, prepare, resolve_config, simulate, simulate_batch, \
     summary
-from jaxmpc._loop import closed_loop, initial_guess, interp, reference_plan, shift_plan, stages_in_first_phase
+from jaxmpc._loop import closed_loop, interp
+from jaxmpc._seeds import empty_cycle, from_cycle, initial_guess, reference_plan, remember, shift_plan, \
+    stages_in_first_phase
 from jaxmpc._scenario import LoopConfig, Rollout, make_pushes, ramp_commands, stack_scenarios, standing_start
 from jaxmpc._gaits import gait_table, horizon
 from jaxmpc._problem import build_problem, translated
@@ -386,18 +388,65 @@ def test_seeds_and_warm_start():
     assert np.all(u(b)[:, :, 0] == 0.0) and np.array_equal(u(b)[:, :, 1], u(ref)[:, :, 1])
 
 
-def test_primal_dual_warm_start_runs_the_same_loop(trot):
-    """``seed="warm_dual"`` changes where each solve starts, not what it converges to; the log replays it."""
-    scenario, config = _scenario(1.0), dataclasses.replace(CONFIG, seed="warm_dual")
+def test_cycle_seed_moves_the_last_solution_at_the_phase():
+    """``seed="cycle"``: the row of the solve's gait phase, moved rigidly to the new x̂_0; the fallback without one."""
+    x0 = np.array([0.3, -0.2, 0.45, 0.01, 0.02, 0.4, 1.0, 0.2, 0.0, 0.1, 0.2, 0.3])
+    feet = np.asarray(standing_start("trot").footholds)
+    p_then = build_problem(x0, feet, "trot", 1, (1.0, 0.0, 0.0))
+    turn = 0.7
+    x1 = x0.copy()
+    x1[[0, 1, 5]] = [2.0, 1.5, x0[5] + turn]
+    p_now = build_problem(x1, feet, "trot", 1, (1.0, 0.0, 0.0))
+    rng = np.random.default_rng(1)
+    plan = Guess(X=jnp.asarray(rng.normal(size=(9, 12))).at[0].set(x0), U=jnp.asarray(rng.normal(size=(8, 24))),
+                 friction_multiplier=jnp.asarray(rng.uniform(size=(8, 4, 4))),
+                 reach_multiplier=jnp.asarray(rng.uniform(size=(8, 4))))
+    fallback = jax.tree_util.tree_map(jnp.zeros_like, plan)
+    config = LoopConfig(seed="cycle")
+
+    @jax.jit
+    def seeds(p_then, p_now, plan, fallback):
+        empty = empty_cycle(8, plan.X.dtype, config)
+        memory = remember(empty, 1, p_then, plan, jnp.asarray(True))
+        failed = remember(empty, 1, p_then, plan, jnp.asarray(False))
+        return (from_cycle(memory, 1, p_now, fallback), from_cycle(memory, 0, p_now, fallback),
+                from_cycle(failed, 1, p_now, fallback), from_cycle(empty, 1, p_now, fallback))
+
+    moved, other_phase, after_failure, first = seeds(p_then, p_now, plan, fallback)
+    for g in (other_phase, after_failure, first):  # no solution at this phase one cycle earlier
+        assert all(np.array_equal(a, b) for a, b in zip(g, fallback))
+    # Rigid motion, checked point by point: x̂_0 lands on the new measurement's position and yaw; every
+    # position keeps its distance and bearing (turned) from it; world vectors turn; the rest is unchanged.
+    c, s_ = np.cos(turn), np.sin(turn)
+    rot = np.array([[c, -s_], [s_, c]])
+    X, U = np.asarray(plan.X), np.asarray(plan.U).reshape(8, 4, 2, 3)
+    mX, mU = np.asarray(moved.X), np.asarray(moved.U).reshape(8, 4, 2, 3)
+    np.testing.assert_allclose(mX[0, [0, 1, 5]], x1[[0, 1, 5]], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(mX[:, :2] - x1[None, :2], (X[:, :2] - x0[None, :2]) @ rot.T, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(mX[:, 6:8], X[:, 6:8] @ rot.T, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(mX[:, 5], X[:, 5] + turn, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(mX[:, [2, 3, 4, 8, 9, 10, 11]], X[:, [2, 3, 4, 8, 9, 10, 11]])
+    np.testing.assert_allclose(mU[..., :2], U[..., :2] @ rot.T, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(mU[..., 2], U[..., 2])
+    np.testing.assert_array_equal(moved.friction_multiplier, plan.friction_multiplier)
+    np.testing.assert_array_equal(moved.reach_multiplier, plan.reach_multiplier)
+
+
+@pytest.mark.parametrize("seed", ["warm_dual", "cycle"])
+def test_primal_dual_warm_start_runs_the_same_loop(trot, seed):
+    """``seed="warm_dual"`` or ``"cycle"`` changes where each solve starts, not what it converges to; the log
+    replays it."""
+    scenario, config = _scenario(1.0), dataclasses.replace(CONFIG, seed=seed)
     dual = simulate(scenario, config)
     log = dual.log
     assert int(dual.stats.failures) == 0 and not bool(dual.stats.fallen)
     # On the steady trot every solve converges to the tolerance (1e-6) from either start to the
     # same optimum, so the applied plans, and with them the whole rollout, agree with the case-D
     # loop's to about that: starts differ in where the stopping test catches the iterates.
-    # Measured against case D: plans 1.8e-7 ("warm_dual") and 2.2e-5 ("warm"); final positions
-    # 1.4e-12 and 4.7e-10 m.  The bounds are 5x the larger.  (Right after a hard push they need
-    # not agree: the problem is not convex and another start can find another local optimum.)
+    # Measured against case D: plans 1.1e-5 ("warm_dual"), 7.4e-6 ("cycle") and 2.2e-5 ("warm");
+    # final positions 1.6e-10, 1.4e-10 and 4.7e-10 m.  The bounds are about 5x the largest.  (Right
+    # after a hard push they need not agree: the problem is not convex and another start can find
+    # another local optimum.)
     np.testing.assert_allclose(log.plan_U, trot.log.plan_U, rtol=0, atol=WARM_PLAN_TOL)
     np.testing.assert_allclose(dual.final.p, trot.final.p, rtol=0, atol=WARM_STATE_TOL)
     # The plans' multipliers are logged; the first phase has none before it, the others are seeded with them.
@@ -409,6 +458,9 @@ def test_primal_dual_warm_start_runs_the_same_loop(trot):
     again = jax.jit(lambda P, G: jax.lax.map(lambda a: solve(a[0], config.solver, a[1]), (P, G)))(problems, guesses)
     assert np.array_equal(np.asarray(again.iterations), np.asarray(log.iterations))
     np.testing.assert_allclose(again.U, log.plan_U, rtol=0, atol=1e-12)
+    # What the seeds save (12 solves): case D 91 iterations, "warm_dual" 71, "cycle" 49; "cycle" starts
+    # its second gait cycle's solves from the first's solutions and its steady ones converge in 3.
+    assert int(np.sum(log.iterations)) <= {"warm_dual": 75, "cycle": 52}[seed]
 
 
 def test_solves_do_not_depend_on_where_the_robot_walks(trot):
