@@ -24,7 +24,9 @@ before the first call (tracing, lowering and XLA's compile).
 
 Two processes: the largest batch split over two processes pinned to one core
 each, for the default solver, for the interior point warm-started from the
-shifted plan and its multipliers (``seed="warm_dual"``), and for the SQP
+shifted plan and its multipliers (``seed="warm_dual"``), for the interior
+point started from the solution at the same gait phase one gait cycle
+earlier (``seed="cycle"``), and for the SQP
 mode's capped variants (``benchmarks/sqp.py``; warm from the shifted plan,
 the plan of the last iterate used whatever its status), with the loop's
 outcomes beside each.
@@ -57,12 +59,14 @@ TARGET = 1000.0
 MAX_REPEATS = 5
 REPEAT_BUDGET_S = 120.0  # stop repeating a batch size once this much time has been spent on it
 # Solver variants of the two-process run: (label, LoopConfig fields, SolverOptions fields).  The default
-# first; the interior point warm-started from the shifted plan and its multipliers; then the SQP mode capped
+# first; the interior point warm-started from the shifted plan and its multipliers, and from the solution one
+# gait cycle earlier; then the SQP mode capped
 # at 2 iterations and at 1 (a real-time iteration), the fast options of docs/solver.md, whose closed-loop
 # outcomes are reported beside their speed.
 TWO_PROCESS_VARIANTS = (
     ("interior point, case-D seed (the default)", {}, {}),
     ("interior point, primal-dual warm start", dict(seed="warm_dual"), {}),
+    ("interior point, solution one gait cycle earlier", dict(seed="cycle"), {}),
     ("SQP, 2 iterations, warm", dict(seed="warm", on_failure="iterate"), dict(method="sqp", max_iterations=2)),
     ("SQP, real-time iteration (1), warm", dict(seed="warm", on_failure="iterate"),
      dict(method="sqp", max_iterations=1)),
@@ -345,6 +349,21 @@ def _variant_table(variants: list[dict]) -> list[str]:
                      f"({v['max_iterations']}) | {v['speed_error'] / samples:.4f} | "
                      f"{v['velocity_error'] / samples:.4f} | {v['tracking'] / max(v['rollouts'], 1):.4f} | "
                      f"{v['roll']:.3f} | {v['pitch']:.3f} | {v['reach']} |")
+    # "The same outcomes" as the default: every solve converged, as many falls and reach events, and the same
+    # errors, tracking cost, roll and pitch to the printed digits.
+    keys = ("fallen", "reach", "rollouts")
+    digits = lambda v: tuple(f"{x:.4f}" for x in (v["speed_error"] / max(v["samples"], 1),  # noqa: E731
+                                                  v["velocity_error"] / max(v["samples"], 1),
+                                                  v["tracking"] / max(v["rollouts"], 1))) + \
+        (f"{v['roll']:.3f}", f"{v['pitch']:.3f}")
+    same = [v for v in variants if v["failures"] == 0 and all(v[k] == base[k] for k in keys)
+            and digits(v) == digits(base)]
+    if same:
+        fast = max(same, key=lambda v: v["robot_s_per_s"])
+        lines += ["", f"Fastest with the default's outcomes (every solve converged; falls, reach events, errors, "
+                  f"tracking cost, roll and pitch as the default's to the printed digits): **{fast['label']}**, "
+                  f"{fast['robot_s_per_s']:.1f} robot-s/s, {fast['robot_s_per_s'] / TARGET:.2f}× the target of "
+                  f"{TARGET:,.0f}."]
     return lines + [""]
 
 
