@@ -106,6 +106,11 @@ def figures(md: str) -> list[tuple[str, str, str | None]]:
                 _find(tabs, {1: loop, 2: "Robot-seconds"}, "robot-s/s",
                       lambda r: r.get("batch") == "1024" and "2 processes" in r.get("rollouts in lock step", "")),
                 None))
+    # The same sweep with the library's default seed (the variants table's "(the default)" row: case D before
+    # the solution one gait cycle earlier became the default).
+    out.append(("closed loop, batch 1024, two pinned processes, the default seed, robot-s/s",
+                _find(tabs, {1: loop, 2: "Two processes: solver variants"}, "robot-s/s",
+                      lambda r: r.get("solver", "").endswith("(the default)")), None))
     return out
 
 

@@ -22,11 +22,12 @@ processes (two processes: IPOPT estimated as twice its one-process rate).
 Compile: ``lower(...).compile()`` of the row's program, timed on its own
 before the first call (tracing, lowering and XLA's compile).
 
-Two processes: the largest batch split over two processes pinned to one core
-each, for the default solver, for the interior point warm-started from the
-shifted plan and its multipliers (``seed="warm_dual"``), for the interior
-point started from the solution at the same gait phase one gait cycle
-earlier (``seed="cycle"``), and for the SQP
+The single- and two-process rows seed every solve as Table III case D (``SEED``),
+as IPOPT's solves are seeded.  Two processes: the largest batch split over two
+processes pinned to one core each, for case D, for the library's default seed
+(the solution at the same gait phase one gait cycle earlier, ``seed="cycle"``),
+for the interior point warm-started from the shifted plan and its multipliers
+(``seed="warm_dual"``), and for the SQP
 mode's capped variants (``benchmarks/sqp.py``; warm from the shifted plan,
 the plan of the last iterate used whatever its status), with the loop's
 outcomes beside each.
@@ -58,15 +59,18 @@ VMAP_MAX_BATCH = 64  # whole-batch vmap rows, for comparison (slower on the CPU;
 TARGET = 1000.0
 MAX_REPEATS = 5
 REPEAT_BUDGET_S = 120.0  # stop repeating a batch size once this much time has been spent on it
-# Solver variants of the two-process run: (label, LoopConfig fields, SolverOptions fields).  The default
-# first; the interior point warm-started from the shifted plan and its multipliers, and from the solution one
-# gait cycle earlier; then the SQP mode capped
-# at 2 iterations and at 1 (a real-time iteration), the fast options of docs/solver.md, whose closed-loop
-# outcomes are reported beside their speed.
+# The seed of the single- and two-process rows and of IPOPT in the same loop (like for like: IPOPT has no
+# warm start from a previous cycle here), Table III case D.
+SEED = "D"
+# Solver variants of the two-process run: (label, LoopConfig fields, SolverOptions fields).  Case D first (the
+# rows above and IPOPT's); the library's default seed, the solution one gait cycle earlier; the interior point
+# warm-started from the shifted plan and its multipliers; then the SQP mode capped at 2 iterations and at 1 (a
+# real-time iteration), the fast options of docs/solver.md, whose closed-loop outcomes are reported beside their
+# speed.
 TWO_PROCESS_VARIANTS = (
-    ("interior point, case-D seed (the default)", {}, {}),
+    ("interior point, case-D seed", dict(seed=SEED), {}),
+    ("interior point, solution one gait cycle earlier (the default)", {}, {}),
     ("interior point, primal-dual warm start", dict(seed="warm_dual"), {}),
-    ("interior point, solution one gait cycle earlier", dict(seed="cycle"), {}),
     ("SQP, 2 iterations, warm", dict(seed="warm", on_failure="iterate"), dict(method="sqp", max_iterations=2)),
     ("SQP, real-time iteration (1), warm", dict(seed="warm", on_failure="iterate"),
      dict(method="sqp", max_iterations=1)),
@@ -108,7 +112,7 @@ def measure_batch(batch: int, share: bool, chunk: int | None = 1) -> dict:
     from jaxmpc._experiments import closed_loop_batch_jit, prepare, replay_problems
 
     scenario = sweep(batch)
-    config = jaxmpc.LoopConfig(duration=DURATION, log="summary")
+    config = jaxmpc.LoopConfig(duration=DURATION, log="summary", seed=SEED)
     scenario, config = prepare(scenario, config, batched=True)
     chunk_n = batch if chunk is None else chunk
     t0 = time.perf_counter()
@@ -254,8 +258,9 @@ def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, sta
         f"Written by `benchmarks/closed_loop.py{' --quick' if quick else ''}` on {started} (total {total_s:.0f} s), "
         f"commit `{info.get('git_commit')}`. Do not edit by hand. Every ratio here is computed and printed by the "
         "script.", "",
-        f"Trot, {DURATION:g} s per rollout (40 solves), N = 2, K = 4, 1 ms RK4 truth steps, float64, seed D for "
-        "every solve, speeds 0.5–1.5 m/s, one push of up to 10 N s per rollout (a Monte-Carlo push sweep), "
+        f"Trot, {DURATION:g} s per rollout (40 solves), N = 2, K = 4, 1 ms RK4 truth steps, float64, seed "
+        f"{SEED} for every solve (but in the rows of the solver variants that name another), speeds 0.5–1.5 m/s, "
+        "one push of up to 10 N s per rollout (a Monte-Carlo push sweep), "
         "`log=\"summary\"`. Wall time of the compiled `simulate_batch` call (compile excluded, reported "
         "separately as the first call, which compiles and runs once), `block_until_ready`, repeated; spread is "
         "min–max over the repeats.", "",
@@ -329,6 +334,21 @@ def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, sta
     return "\n".join(lines) + "\n"
 
 
+def _differences(v: dict, base: dict) -> str:
+    """How a variant's loop outcomes differ from ``base``'s, at the table's printed digits."""
+    def printed(r):
+        samples, rollouts = max(r["samples"], 1), max(r["rollouts"], 1)
+        return {"falls": str(r["fallen"]), "unconverged solves": str(r["failures"]),
+                "speed error": f"{r['speed_error'] / samples:.4f}",
+                "velocity error": f"{r['velocity_error'] / samples:.4f}",
+                "tracking cost": f"{r['tracking'] / rollouts:.4f}", "max roll": f"{r['roll']:.3f}",
+                "max pitch": f"{r['pitch']:.3f}", "reach events": str(r["reach"])}
+    a, b = printed(v), printed(base)
+    same = [k for k in a if a[k] == b[k]]
+    other = [f"{k} {a[k]} against {b[k]}" for k in a if a[k] != b[k]]
+    return "the same " + ", ".join(same) + (("; " + "; ".join(other)) if other else "")
+
+
 def _variant_table(variants: list[dict]) -> list[str]:
     """The two-process runs of each solver variant, with the loop's outcomes."""
     base = variants[0]
@@ -338,7 +358,7 @@ def _variant_table(variants: list[dict]) -> list[str]:
              f"{base['repeats']}). *Unconverged*: solves whose status is not SUCCESS; for the capped SQP rows that "
              "is by design (`on_failure=\"iterate\"`: the last iterate's plan is used). Errors are means over the "
              "settled samples, tracking cost the mean per rollout, roll and pitch the largest over the batch.", "",
-             "| solver | robot-s/s | wall s (mean) | ÷ default | fallen | unconverged / solves | iterations mean (max) "
+             "| solver | robot-s/s | wall s (mean) | ÷ case D | fallen | unconverged / solves | iterations mean (max) "
              "| speed error m/s | velocity error m/s | tracking cost | max roll rad | max pitch rad | reach events |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for v in variants:
@@ -349,21 +369,10 @@ def _variant_table(variants: list[dict]) -> list[str]:
                      f"({v['max_iterations']}) | {v['speed_error'] / samples:.4f} | "
                      f"{v['velocity_error'] / samples:.4f} | {v['tracking'] / max(v['rollouts'], 1):.4f} | "
                      f"{v['roll']:.3f} | {v['pitch']:.3f} | {v['reach']} |")
-    # "The same outcomes" as the default: every solve converged, as many falls and reach events, and the same
-    # errors, tracking cost, roll and pitch to the printed digits.
-    keys = ("fallen", "reach", "rollouts")
-    digits = lambda v: tuple(f"{x:.4f}" for x in (v["speed_error"] / max(v["samples"], 1),  # noqa: E731
-                                                  v["velocity_error"] / max(v["samples"], 1),
-                                                  v["tracking"] / max(v["rollouts"], 1))) + \
-        (f"{v['roll']:.3f}", f"{v['pitch']:.3f}")
-    same = [v for v in variants if v["failures"] == 0 and all(v[k] == base[k] for k in keys)
-            and digits(v) == digits(base)]
-    if same:
-        fast = max(same, key=lambda v: v["robot_s_per_s"])
-        lines += ["", f"Fastest with the default's outcomes (every solve converged; falls, reach events, errors, "
-                  f"tracking cost, roll and pitch as the default's to the printed digits): **{fast['label']}**, "
-                  f"{fast['robot_s_per_s']:.1f} robot-s/s, {fast['robot_s_per_s'] / TARGET:.2f}× the target of "
-                  f"{TARGET:,.0f}."]
+    default = next(v for v in variants if v["label"].endswith("(the default)"))
+    lines += ["", f"The library's default seed: **{default['robot_s_per_s']:.1f} robot-s/s, "
+              f"{default['robot_s_per_s'] / TARGET:.2f}× the target** of {TARGET:,.0f}; against case D "
+              f"{_differences(default, base)}."]
     return lines + [""]
 
 

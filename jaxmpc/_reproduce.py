@@ -58,6 +58,7 @@ IPOPT_ITERATIONS = {"A": 28, "B": 26, "C": 19, "D": 6}  # SPEC §9, trot, measur
 SOLVE_REPEATS = 3  # each case-experiment solve re-run alone this many times; the best time counts
 CASE_GAITS = ("trot", "bound", "rotary_gallop")
 CASES = ("A", "B", "C", "D")  # Table III's seeds
+PAPER_SEED = "D"  # every other experiment's solves: the paper's setting, not the library's default warm start
 RAMP_STEADY = 2.0  # s: the ramp's steady state is measured over its last this many seconds
 
 
@@ -160,7 +161,8 @@ def _exp_gaits(sizes: ExperimentSizes, out: str, log: Callable) -> dict:
             keys = [(g, v, name) for g, v in runs if _n_phases(g) == n_ph
                     for name, (_, r) in VARIANTS.items() if r == rate]
             scenarios = [_with_arm(standing_start(g, v), LEVER_ARMS[VARIANTS[name][0]]) for g, v, name in keys]
-            config = LoopConfig(n_phases=n_ph, duration=sizes.gaits, log_plans=False, angular_rate=rate)
+            config = LoopConfig(n_phases=n_ph, duration=sizes.gaits, log_plans=False, angular_rate=rate,
+                                seed=PAPER_SEED)
             start = time.perf_counter()
             rollouts = _batch(scenarios, config)
             log(f"gaits: {len(keys)} rollouts with N={n_ph}, ω measured as {rate} rates, in one batch, "
@@ -219,7 +221,7 @@ def _exp_push(sizes: ExperimentSizes, out: str, log: Callable) -> dict:
             t_push = sizes.push_time + 0.25 * phase  # trot phases are 0.25 s: a phase-0 or phase-1 start
             keys.append((speed, phase, t_push))
             scenarios.append(standing_start("trot", speed, pushes=make_pushes([t_push], [PAPER_PUSH])))
-    rollouts = _batch(scenarios, LoopConfig(duration=sizes.push))
+    rollouts = _batch(scenarios, LoopConfig(duration=sizes.push, seed=PAPER_SEED))
     results = {}
     for (speed, phase, t_push), r in zip(keys, rollouts):
         s = summary(r)
@@ -259,7 +261,7 @@ def _exp_ramp(sizes: ExperimentSizes, out: str, log: Callable) -> dict:
     commands = ramp_commands([0.0, sizes.ramp_end], [0.0, 1.0])
     scenario = standing_start("trot", 0.0, commands=commands)
     paper, midpoint = _batch([scenario, _with_arm(scenario, LEVER_ARMS["midpoint"])],
-                             LoopConfig(duration=sizes.ramp))
+                             LoopConfig(duration=sizes.ramp, seed=PAPER_SEED))
     result = _ramp_measures(paper, sizes)
     result["midpoint"] = _ramp_measures(midpoint, sizes)
     log(f"ramp: steady pitch {result['steady_pitch_deg']:.1f} deg, peak roll {result['peak_roll_deg']:.2f} deg")
@@ -281,7 +283,7 @@ def _turn_schedule(duration: float):
 def _exp_turn(sizes: ExperimentSizes, out: str, log: Callable) -> dict:
     commands, windows = _turn_schedule(sizes.turn)
     scenario = standing_start("bound", 2.0, commands=commands)
-    r = jax.tree_util.tree_map(np.asarray, simulate(scenario, LoopConfig(duration=sizes.turn)))
+    r = jax.tree_util.tree_map(np.asarray, simulate(scenario, LoopConfig(duration=sizes.turn, seed=PAPER_SEED)))
     s = summary(r)
     series = division_series(r)
     turns = {}

@@ -67,8 +67,10 @@ class LoopConfig:
         solver: :class:`~jaxmpc.SolverOptions`; ``max_slots`` /
             ``max_footholds`` left ``None`` are sized for the gait(s) by
             :func:`resolve_config` (max over all phases).
-        seed: one of :data:`SEEDS`.  Cases ``"A"``–``"C"`` also set R = 0 in
-            the solve, as Table III does.
+        seed: one of :data:`SEEDS` (default ``"cycle"``: the solution at
+            the same gait phase one cycle earlier, which converges to the
+            case-D seed's optimum in fewer iterations).  Cases ``"A"``–``"C"``
+            also set R = 0 in the solve, as Table III does.
         on_failure: ``"reference"`` (run ``u_ref`` after a failed solve) or
             ``"iterate"`` (run the last iterate if finite, else ``u_ref``).
         log: ``"full"`` (a :class:`PhaseRecord` per phase, stacked) or
@@ -98,7 +100,7 @@ class LoopConfig:
     substep: float = 1e-3
     n_substeps: int | None = None
     solver: SolverOptions = SolverOptions()
-    seed: str = "D"
+    seed: str = "cycle"
     on_failure: str = "reference"
     log: str = "full"
     log_plans: bool = True

@@ -66,7 +66,7 @@ WARM_STATE_TOL = 2e-9  # m
 GRAD_RTOL = 1.5e-5
 
 PAPER_PUSH = (-23.1, 8.25, 0.0)  # N s, Sec. IV-C
-CONFIG = LoopConfig(duration=3.0)  # trot, N = 2, K = 4, seed D, full logs
+CONFIG = LoopConfig(duration=3.0)  # trot, N = 2, K = 4, the default seed ("cycle"), full logs
 # Solver statistics that round-off may change without changing the solution (see BATCH_TOL).
 ITERATION_LEAVES = ("iterations", "iterations_sq", "max_iterations")
 
@@ -291,7 +291,11 @@ def test_failed_solves_run_the_reference_policy(trot):
     assert s["failures"] == s["solves"]
     assert np.array_equal(log.failed, running)
     assert np.all(log.status[running] == Status.MAX_ITERATIONS)
-    for leaf in jax.tree_util.tree_leaves(log):
+    # The plans' multipliers (logged with the default seed, which starts from them) are NaN after a failure:
+    # the seed that would start from them starts cold instead.
+    multipliers = (log.plan_friction_multiplier, log.plan_reach_multiplier)
+    assert all(np.all(np.isnan(m[running])) for m in multipliers)
+    for leaf in jax.tree_util.tree_leaves(log._replace(plan_friction_multiplier=None, plan_reach_multiplier=None)):
         if leaf.dtype.kind == "f":
             assert np.all(np.isfinite(leaf))
     # The applied plan is the reference policy: its first state is the measurement and,
@@ -432,8 +436,14 @@ def test_cycle_seed_moves_the_last_solution_at_the_phase():
     np.testing.assert_array_equal(moved.reach_multiplier, plan.reach_multiplier)
 
 
+@pytest.fixture(scope="module")
+def case_d():
+    """The steady trot with every solve seeded as Table III case D (the paper's seed; no warm start)."""
+    return simulate(_scenario(1.0), dataclasses.replace(CONFIG, seed="D"))
+
+
 @pytest.mark.parametrize("seed", ["warm_dual", "cycle"])
-def test_primal_dual_warm_start_runs_the_same_loop(trot, seed):
+def test_primal_dual_warm_start_runs_the_same_loop(case_d, seed):
     """``seed="warm_dual"`` or ``"cycle"`` changes where each solve starts, not what it converges to; the log
     replays it."""
     scenario, config = _scenario(1.0), dataclasses.replace(CONFIG, seed=seed)
@@ -447,8 +457,8 @@ def test_primal_dual_warm_start_runs_the_same_loop(trot, seed):
     # final positions 1.6e-10, 1.4e-10 and 4.7e-10 m.  The bounds are about 5x the largest.  (Right
     # after a hard push they need not agree: the problem is not convex and another start can find
     # another local optimum.)
-    np.testing.assert_allclose(log.plan_U, trot.log.plan_U, rtol=0, atol=WARM_PLAN_TOL)
-    np.testing.assert_allclose(dual.final.p, trot.final.p, rtol=0, atol=WARM_STATE_TOL)
+    np.testing.assert_allclose(log.plan_U, case_d.log.plan_U, rtol=0, atol=WARM_PLAN_TOL)
+    np.testing.assert_allclose(dual.final.p, case_d.final.p, rtol=0, atol=WARM_STATE_TOL)
     # The plans' multipliers are logged; the first phase has none before it, the others are seeded with them.
     assert log.plan_friction_multiplier.shape == (12, 8, 4, 4) and log.plan_reach_multiplier.shape == (12, 8, 4)
     assert np.all(np.isfinite(log.plan_friction_multiplier)) and np.all(np.asarray(log.plan_friction_multiplier) >= 0)

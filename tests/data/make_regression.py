@@ -58,11 +58,12 @@ def _gradient_outputs() -> dict[str, np.ndarray]:
 
 
 def _closed_loop_outputs() -> dict[str, np.ndarray]:
-    # The same scenario and configuration as tests/test_closed_loop.py's ``pushed``: one compile for both.
+    # The scenario of tests/test_closed_loop.py's ``pushed``, each solve seeded as Table III case D: the
+    # default when this file was written (the default is now the solution one gait cycle earlier).
     commands = jaxmpc.ramp_commands([1.0, 2.0], [[0.5, 0.0, 0.0], [0.5, 0.0, 0.0]])
     scenario = jaxmpc.standing_start("trot", 0.5, None, pushes=jaxmpc.make_pushes([1.0], [PAPER_PUSH]),
                                      commands=commands)
-    rollout = jaxmpc.simulate(scenario, jaxmpc.LoopConfig(duration=3.0))
+    rollout = jaxmpc.simulate(scenario, jaxmpc.LoopConfig(duration=3.0, seed="D"))
     leaves = jax.tree_util.tree_flatten_with_path(rollout)[0]
     return {"loop/" + jax.tree_util.keystr(path): np.asarray(v) for path, v in leaves}
 
