@@ -294,7 +294,7 @@ def report(results: list[dict], ipopt: dict | None, info: dict, quick: bool, sta
     one = next(r for r in results if r["batch"] == 1)
     where = f"batch {best['batch']}" + (f" on {best['processes']} processes" if "processes" in best else "")
     slowest = max(results, key=lambda r: r["compile_s"])
-    lines += ["", f"Best: {best['robot_s_per_s']:.1f} robot-s/s at {where} "
+    lines += ["", f"Best of these rows (seed {SEED}): {best['robot_s_per_s']:.1f} robot-s/s at {where} "
               f"({best['robot_s_per_s'] / TARGET:.2f}× the target). Solver share: the same batch run once more with the "
               "solver capped at 0 iterations (one evaluation per solve; the RK4 truth model, problem building and the "
               "scan unchanged); the difference in wall time, scaled by (iterations + 1) / iterations, over the loop's "

@@ -36,12 +36,17 @@ COLD = 64
 
 # (label, LoopConfig fields, SolverOptions fields)
 VARIANTS = (
-    ("interior point, case-D seed (the default)", dict(seed="D"), dict()),
+    ("interior point, case-D seed", dict(seed="D"), dict()),
+    ("interior point, solution one gait cycle earlier (the default)", dict(), dict()),
     ("interior point, warm (shifted plan)", dict(seed="warm"), dict()),
     ("interior point, warm with multipliers (seed warm_dual)", dict(seed="warm_dual"), dict()),
     ("SQP to convergence, warm", dict(seed="warm"), dict(method="sqp")),
     ("SQP, 2 iterations, warm", dict(seed="warm", on_failure="iterate"), dict(method="sqp", max_iterations=2)),
     ("SQP, real-time iteration (1), warm", dict(seed="warm", on_failure="iterate"),
+     dict(method="sqp", max_iterations=1)),
+    ("SQP, 2 iterations, from one gait cycle earlier", dict(on_failure="iterate"),
+     dict(method="sqp", max_iterations=2)),
+    ("SQP, real-time iteration (1), from one gait cycle earlier", dict(on_failure="iterate"),
      dict(method="sqp", max_iterations=1)),
 )
 
@@ -162,7 +167,7 @@ def main(argv=None) -> int:
         "SUCCESS (for the capped SQP rows that is by design: with `on_failure=\"iterate\"` their plans run; for the "
         "others the reference policy would). Errors are means over the settled samples; roll and pitch the largest "
         "over the batch.", "",
-        "| solver | robot-s/s | wall s median (min–max) | ÷ default | first call s | fallen | unconverged / solves "
+        "| solver | robot-s/s | wall s median (min–max) | ÷ case D | first call s | fallen | unconverged / solves "
         "| iterations mean (max) | speed error m/s | velocity error m/s | tracking cost | max roll rad "
         "| max pitch rad | reach events |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]

@@ -342,15 +342,17 @@ def replay_problems(scenario: Scenario, log: PhaseRecord, config: LoopConfig):
 
     # "cycle": the loop's memory of the last solution at each gait phase, replayed in order.
     def remembered(by_phase, a):
-        problem, fallback, phase, running, plan, failed = a
+        problem, fallback, phase, running, plan = a
         seed = from_cycle(by_phase, phase, problem, fallback)
-        new = remember(by_phase, phase, problem, plan, ~failed)
+        # The loop remembers the plans that are the solver's, not the reference policy: exactly those whose
+        # multipliers are logged finite (jaxmpc._loop._phase_plan).
+        new = remember(by_phase, phase, problem, plan, jnp.all(jnp.isfinite(plan.reach_multiplier)))
         return jax.tree_util.tree_map(lambda x, y: jnp.where(running, x, y), new, by_phase), seed
 
     plans = Guess(X=log.plan_X, U=log.plan_U, friction_multiplier=log.plan_friction_multiplier,
                   reach_multiplier=log.plan_reach_multiplier)
     start = empty_cycle(log.plan_U.shape[1], log.plan_U.dtype, config)
-    _, seeds = lax.scan(remembered, start, (problems, seeds, log.phase, log.running, plans, log.failed))
+    _, seeds = lax.scan(remembered, start, (problems, seeds, log.phase, log.running, plans))
     return problems, seeds
 
 

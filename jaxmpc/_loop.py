@@ -109,6 +109,7 @@ class PhaseSolve(NamedTuple):
     solution: Solution
     plan: Guess  # the solution, or the reference policy after a failure
     failed: Array  # () bool: status not SUCCESS, or a non-finite plan
+    solved: Array  # () bool: the plan is the solver's (not the reference policy)
 
 
 def _idle_solution(problem: Problem, init: Guess, config: LoopConfig) -> Solution:
@@ -150,7 +151,7 @@ def _phase_plan(sol: Solution, problem: Problem, config: LoopConfig) -> PhaseSol
     if with_multipliers(config):  # the multipliers seed the next solve; after a fallback it has none
         plan = plan._replace(friction_multiplier=jnp.where(use, sol.friction_multiplier, jnp.nan),
                              reach_multiplier=jnp.where(use, sol.reach_multiplier, jnp.nan))
-    return PhaseSolve(solution=sol, plan=plan, failed=failed)
+    return PhaseSolve(solution=sol, plan=plan, failed=failed, solved=use)
 
 
 class _Carry(NamedTuple):
@@ -361,7 +362,7 @@ def _after_solve(carry: _Carry, scenario: Scenario, config: LoopConfig, pre: _Pr
         yaw_d=keep(problem.xd[n_first, 5], carry.yaw_d),
         shifted=jax.tree_util.tree_map(keep, shift_plan(plan, n_first), carry.shifted),
         by_phase=(None if carry.by_phase is None else
-                  jax.tree_util.tree_map(keep, remember(carry.by_phase, carry.phase, problem, plan, ~failed),
+                  jax.tree_util.tree_map(keep, remember(carry.by_phase, carry.phase, problem, plan, solved.solved),
                                          carry.by_phase)),
         has_prev=carry.has_prev | running,
         pushed=pushed,

@@ -8,7 +8,8 @@
 - ``"cycle"``: the solution of the solve at the same gait phase one gait
   cycle earlier, with its multipliers, moved to the new measurement
   (translated horizontally and turned by the change of yaw); ``"warm_dual"``
-  where there is none (the first cycle, or that solve failed).
+  where there is none (the first cycle, or that phase ran the reference
+  policy after a failed solve).
 
 Why ``"cycle"``: the control model of eq. (9) holds the lever arms over a
 division while the true foot is world-fixed (SPEC §3), so the state measured
@@ -130,7 +131,7 @@ class CyclePlans(NamedTuple):
 
     plan: Guess  # the solution, with its multipliers
     origin: Array  # (MAX_PHASES, 3) x̂_0's x, y and yaw at that solve
-    valid: Array  # (MAX_PHASES,) bool: that phase was solved, and the solve did not fail
+    valid: Array  # (MAX_PHASES,) bool: that phase was solved and ran the solver's plan (not the fallback)
 
 
 def empty_cycle(T, dtype, config: LoopConfig) -> CyclePlans:
