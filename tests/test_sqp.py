@@ -141,11 +141,13 @@ def test_bad_solver_options_are_rejected(kwargs, word):
         jaxmpc.SolverOptions(**kwargs)
 
 
-def test_real_time_iteration_recovers_from_the_paper_push():
-    """The closed loop with one quadratic program per phase, warm from the shifted plan (Sec. IV-C's push)."""
+@pytest.mark.parametrize("seed", ["warm", "cycle"])
+def test_real_time_iteration_recovers_from_the_paper_push(seed):
+    """The closed loop with one quadratic program per phase, warm from the shifted plan or from one gait cycle
+    earlier (Sec. IV-C's push)."""
     push = (-23.1, 8.25, 0.0)  # N s
     scenario = jaxmpc.standing_start("trot", 0.5, pushes=jaxmpc.make_pushes([1.0], [push]))
-    config = jaxmpc.LoopConfig(duration=3.0, seed="warm", on_failure="iterate",
+    config = jaxmpc.LoopConfig(duration=3.0, seed=seed, on_failure="iterate",
                                solver=jaxmpc.SolverOptions(method="sqp", max_iterations=1))
     rollout = jaxmpc.simulate(scenario, config)
     s = jaxmpc.summary(rollout)
@@ -158,3 +160,22 @@ def test_real_time_iteration_recovers_from_the_paper_push():
     t = np.asarray(log.time)
     speeds = np.asarray(log.measured)[(t >= 2.5) & np.asarray(log.running), 6]
     assert speeds.size and np.all(np.abs(speeds - 0.5) <= 0.05), speeds
+    if seed == "cycle":
+        # No solve converges in one iteration here, yet each phase from the second gait cycle on starts from
+        # the iterate the same phase ran one cycle earlier (on_failure="iterate": the solver's plan ran), moved
+        # to the new measurement; the replay that time_solves uses rebuilds those seeds.
+        from jaxmpc._experiments import _replay_jit, prepare
+        from jaxmpc._seeds import moved_plan
+
+        assert not np.any(np.asarray(log.status) == jaxmpc.Status.SUCCESS)
+        sc, cfg = prepare(scenario, config, batched=False)
+        problems, seeds = _replay_jit(sc, log, config=cfg)
+        # Solved from the replayed seeds, the loop's plans come back: the loop started from those seeds too.
+        again = jax.jit(jax.vmap(lambda p, g: jaxmpc.solve(p, cfg.solver, g)))(problems, seeds)
+        np.testing.assert_allclose(again.U, log.plan_U, rtol=0, atol=1e-9)
+        origin = lambda x: jnp.asarray(x)[jnp.array([0, 1, 5])]  # noqa: E731
+        for i in range(2, int(np.sum(np.asarray(log.running)))):
+            then = jaxmpc.Guess(X=log.plan_X[i - 2], U=log.plan_U[i - 2])
+            moved = moved_plan(then, origin(log.measured[i - 2]), origin(log.measured[i]))
+            np.testing.assert_allclose(seeds.U[i], moved.U, rtol=0, atol=1e-12)
+            np.testing.assert_array_equal(seeds.reach_multiplier[i], log.plan_reach_multiplier[i - 2])
