@@ -83,7 +83,8 @@ def main(argv=None) -> int:
              f"Written by `{info['script']}` on {started}, commit `{info['git_commit']}` (git describe --always "
              "--dirty). Do not edit by hand.", "",
              f"{args.batch} trot rollouts of {DURATION:g} s with different speeds and pushes (the closed-loop "
-             f"benchmark's sweep) in one `simulate_batch(..., chunk=None)` call, the whole batch vmapped "
+             f"benchmark's sweep; `LoopConfig`'s default seed, `{config.seed}`) in one "
+             "`simulate_batch(..., chunk=None)` call, the whole batch vmapped "
              f"({batch_s:.0f} s including compilation, "
              f"jax {info['jax']}, float64, {info['cpu_model']}, {info['cores']} cores); {len(picks)} evenly spaced "
              "members re-run alone with `simulate`. Compared: final truth state and every accumulated "
