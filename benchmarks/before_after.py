@@ -102,7 +102,7 @@ def figures(md: str) -> list[tuple[str, str, str | None]]:
         out.append((f"trot: batch {batch}, queued lock step ÷ `lax.map` (batched.py, same run)",
                     _find(tabs, q, "÷ `lax.map`", lambda r, b=batch: r.get("batch") == str(b)
                           and r.get("mode", "").startswith("queued")).split(" (")[0], None))
-    out.append(("closed loop, batch 1024, two pinned processes, robot-s/s",
+    out.append(("closed loop, batch 1024, two pinned processes, case-D seed, robot-s/s",
                 _find(tabs, {1: loop, 2: "Robot-seconds"}, "robot-s/s",
                       lambda r: r.get("batch") == "1024" and "2 processes" in r.get("rollouts in lock step", "")),
                 None))
