@@ -322,6 +322,8 @@ def replay_problems(scenario: Scenario, log: PhaseRecord, config: LoopConfig):
 
     def one(measured, footholds, phase, t, yaw_d, prev, prev_phase, has_prev):
         problem, hz = build_phase_problem(measured, footholds, table, phase, t, yaw_d, scenario, config)
+        if config.seed == "cycle":  # seeded below, from the log in order
+            return problem, None
         prev_hz = horizon(table, prev_phase, n_phases=config.n_phases, divisions=config.divisions)
         shifted = shift_plan(prev, stages_in_first_phase(prev_hz))
         return problem, initial_guess(problem, hz, config, shifted, has_prev)
@@ -342,8 +344,8 @@ def replay_problems(scenario: Scenario, log: PhaseRecord, config: LoopConfig):
 
     # "cycle": the loop's memory of the last solution at each gait phase, replayed in order.
     def remembered(by_phase, a):
-        problem, fallback, phase, running, plan = a
-        seed = from_cycle(by_phase, phase, problem, fallback)
+        problem, phase, running, plan = a
+        seed = from_cycle(by_phase, phase, problem, config.solver)
         # The loop remembers the plans that are the solver's, not the reference policy: exactly those whose
         # multipliers are logged finite (jaxmpc._loop._phase_plan).
         new = remember(by_phase, phase, problem, plan, jnp.all(jnp.isfinite(plan.reach_multiplier)))
@@ -352,7 +354,7 @@ def replay_problems(scenario: Scenario, log: PhaseRecord, config: LoopConfig):
     plans = Guess(X=log.plan_X, U=log.plan_U, friction_multiplier=log.plan_friction_multiplier,
                   reach_multiplier=log.plan_reach_multiplier)
     start = empty_cycle(log.plan_U.shape[1], log.plan_U.dtype, config)
-    _, seeds = lax.scan(remembered, start, (problems, seeds, log.phase, log.running, plans))
+    _, seeds = lax.scan(remembered, start, (problems, log.phase, log.running, plans))
     return problems, seeds
 
 

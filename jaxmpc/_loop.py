@@ -290,9 +290,10 @@ def _before_solve(carry: _Carry, scenario: Scenario, config: LoopConfig) -> _Pre
     x_solve = jnp.where(running, measured, x_solve)
     feet_solve = jnp.where(running, carry.footholds, feet_solve)
     problem, hz = build_phase_problem(x_solve, feet_solve, table, carry.phase, t, carry.yaw_d, scenario, config)
-    init = initial_guess(problem, hz, config, carry.shifted, carry.has_prev)
     if config.seed == "cycle":
-        init = from_cycle(carry.by_phase, carry.phase, problem, init)
+        init = from_cycle(carry.by_phase, carry.phase, problem, config.solver)
+    else:
+        init = initial_guess(problem, hz, config, carry.shifted, carry.has_prev)
     return _PreSolve(t=t, running=running, measured=measured, problem=problem, init=init, hz=hz,
                      n_first=stages_in_first_phase(hz))
 

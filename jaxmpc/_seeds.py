@@ -7,9 +7,10 @@
   (23)–(24).
 - ``"cycle"``: the solution of the solve at the same gait phase one gait
   cycle earlier, with its multipliers, moved to the new measurement
-  (translated horizontally and turned by the change of yaw); ``"warm_dual"``
-  where there is none (the first cycle, or that phase ran the reference
-  policy after a failed solve).
+  (translated horizontally and turned by the change of yaw), where its
+  inputs score an objective no higher than case D's on the new problem;
+  case D otherwise, and where there is none (the first cycle, or that phase
+  ran the reference policy after a failed solve).
 
 Why ``"cycle"``: the control model of eq. (9) holds the lever arms over a
 division while the true foot is world-fixed (SPEC §3), so the state measured
@@ -19,7 +20,13 @@ are then far from the new optimum.  The truth's motion is periodic, though: a
 steady gait meets the same measured state (up to where it is and which way it
 faces) at the same gait phase of every cycle, and its horizon has the same
 contact pattern, so the problem, and its solution, repeat
-(``benchmarks/closed_loop.py``: iterations per solve of each seed).
+(``benchmarks/closed_loop.py``: iterations per solve of each seed).  Not after
+a push: there the remembered plan's forces, run from the pushed state, score
+worse than the reference policy of (18)–(21), whose footholds follow the
+measured velocity, and starting from them the solve can end in a worse local
+optimum (the problem is not convex): near the edge of recovery, sideways
+pushes that the case-D seed recovered from made the robot fall.  The
+objective decides, with no threshold to tune.
 """
 
 from __future__ import annotations
@@ -35,7 +42,8 @@ from jaxmpc._params import Weights
 from jaxmpc._problem import Problem, seed_guess
 from jaxmpc._rotations import rotate_xy
 from jaxmpc._scenario import LoopConfig
-from jaxmpc._solver_types import Guess
+from jaxmpc._solver import seed_objective
+from jaxmpc._solver_types import Guess, SolverOptions
 
 __all__ = ["CyclePlans", "effective_weights", "empty_cycle", "empty_plan", "from_cycle", "initial_guess",
            "moved_plan", "reference_plan", "remember", "shift_plan", "stages_in_first_phase", "with_multipliers"]
@@ -84,9 +92,10 @@ def empty_plan(T, dtype, config: LoopConfig) -> Guess:
 
 
 def initial_guess(problem: Problem, hz, config: LoopConfig, shifted: Guess, has_prev):
-    """The solver seed of ``config.seed`` (a :class:`Guess`); for ``"cycle"`` its fallback, ``"warm_dual"``'s
-    (:func:`from_cycle` replaces it where a solution one cycle earlier exists)."""
+    """The solver seed of ``config.seed`` (a :class:`Guess`), but ``"cycle"``'s (:func:`from_cycle`)."""
     seed = config.seed
+    if seed == "cycle":
+        raise ValueError("the seed 'cycle' is from_cycle's")
     if seed == "A":
         return Guess(*seed_guess(problem, forces=False, footholds=False))
     if seed == "B":
@@ -172,9 +181,14 @@ def remember(cycle: CyclePlans, phase, problem: Problem, plan: Guess, ok) -> Cyc
                       valid=put(cycle.valid, ok))
 
 
-def from_cycle(cycle: CyclePlans, phase, problem: Problem, fallback: Guess) -> Guess:
-    """The seed ``"cycle"``: phase ``phase``'s solution one cycle earlier moved to ``problem``'s x̂_0, else
-    ``fallback``."""
+def from_cycle(cycle: CyclePlans, phase, problem: Problem, options: SolverOptions) -> Guess:
+    """The seed ``"cycle"``: phase ``phase``'s solution one cycle earlier moved to ``problem``'s x̂_0 where
+    there is one and it starts no worse (:func:`~jaxmpc._solver.seed_objective`) than case D; else case D,
+    every row's multiplier cold (NaN)."""
     row = jax.tree_util.tree_map(lambda a: a[phase], cycle)
     moved = moved_plan(row.plan, row.origin, _origin(problem.x0))
-    return jax.tree_util.tree_map(lambda a, b: jnp.where(row.valid, a, b), moved, fallback)
+    ref = reference_plan(problem)
+    ref = ref._replace(friction_multiplier=jnp.full_like(moved.friction_multiplier, jnp.nan),
+                       reach_multiplier=jnp.full_like(moved.reach_multiplier, jnp.nan))
+    use = row.valid & (seed_objective(problem, options, moved) <= seed_objective(problem, options, ref))
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(use, a, b), moved, ref)

@@ -34,7 +34,7 @@ from jaxmpc._rollout import decode
 from jaxmpc._solver_types import Guess, Solution, SolverOptions, Status
 from jaxmpc._validation import check_array, check_type
 
-__all__ = ["idle_solution", "solve", "solve_batch", "solve_jit", "solve_problem"]
+__all__ = ["idle_solution", "seed_objective", "solve", "solve_batch", "solve_jit", "solve_problem"]
 
 
 def solve(problem: Problem, options: SolverOptions = SolverOptions(), init: Guess | None = None) -> Solution:
@@ -145,6 +145,14 @@ def _finish(state, problem: Problem, lay, options: SolverOptions, origin) -> Sol
                     violation=max_violation(problem, X, U), stationarity=state.stationarity,
                     complementarity=state.complementarity, status=status, friction_multiplier=lam_f,
                     reach_multiplier=lam_r, z=z)
+
+
+def seed_objective(problem: Problem, options: SolverOptions, init: Guess):
+    """The objective (11) a solve started from ``init`` starts at: its inputs rolled out from x̂_0 ((9)–(10))."""
+    _, problem, init = _centred(problem, init._replace(friction_multiplier=None, reach_multiplier=None))
+    lay, z0, _ = _start(problem, options, init)
+    X, U = decode(z0, problem, lay)
+    return objective(problem, X, U)
 
 
 def idle_solution(problem: Problem, options: SolverOptions, init: Guess | None, plan: Guess) -> Solution:

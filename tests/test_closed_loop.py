@@ -45,15 +45,15 @@ from helpers import central_difference, tree_allclose
 from jaxmpc._experiments import _replay_jit, closed_loop_jit, prepare, resolve_config, simulate, simulate_batch, \
     summary
 from jaxmpc._loop import closed_loop, interp
-from jaxmpc._seeds import empty_cycle, from_cycle, initial_guess, reference_plan, remember, shift_plan, \
-    stages_in_first_phase
+from jaxmpc._seeds import empty_cycle, from_cycle, initial_guess, moved_plan, reference_plan, remember, \
+    shift_plan, stages_in_first_phase
 from jaxmpc._scenario import LoopConfig, Rollout, make_pushes, ramp_commands, stack_scenarios, standing_start
 from jaxmpc._gaits import gait_table, horizon
 from jaxmpc._problem import build_problem, translated
 from jaxmpc._params import Params, Weights
 from jaxmpc._simulator import TruthState
 from jaxmpc._solver import solve
-from jaxmpc._solver_types import Guess
+from jaxmpc._solver_types import Guess, SolverOptions
 
 SPEED_TOL = 0.003
 VELOCITY_TOL = 0.008
@@ -393,37 +393,49 @@ def test_seeds_and_warm_start():
 
 
 def test_cycle_seed_moves_the_last_solution_at_the_phase():
-    """``seed="cycle"``: the row of the solve's gait phase, moved rigidly to the new x̂_0; the fallback without one."""
+    """``seed="cycle"``: the solution at the solve's gait phase one cycle earlier where it starts no worse than
+    case D (moved rigidly to the new x̂_0), else case D with cold multipliers; and the rigid motion itself."""
     x0 = np.array([0.3, -0.2, 0.45, 0.01, 0.02, 0.4, 1.0, 0.2, 0.0, 0.1, 0.2, 0.3])
     feet = np.asarray(standing_start("trot").footholds)
-    p_then = build_problem(x0, feet, "trot", 1, (1.0, 0.0, 0.0))
+    problem = build_problem(x0, feet, "trot", 1, (1.0, 0.0, 0.0))
+    options = SolverOptions()
+    config = LoopConfig(seed="cycle")
+    rng = np.random.default_rng(1)
+
+    @jax.jit
+    def seeds(problem):
+        sol = solve(problem, options)
+        plan = Guess(X=sol.X, U=sol.U, friction_multiplier=sol.friction_multiplier,
+                     reach_multiplier=sol.reach_multiplier)
+        bad = plan._replace(U=plan.U + 50.0 * jnp.asarray(rng.normal(size=(8, 24))))  # forces off by ~50 N
+        empty = empty_cycle(8, plan.X.dtype, config)
+        memory = remember(empty, 1, problem, plan, jnp.asarray(True))
+        return plan, (from_cycle(memory, 1, problem, options), from_cycle(memory, 0, problem, options),
+                      from_cycle(remember(empty, 1, problem, plan, jnp.asarray(False)), 1, problem, options),
+                      from_cycle(remember(empty, 1, problem, bad, jnp.asarray(True)), 1, problem, options))
+
+    plan, (same, other_phase, after_failure, worse) = seeds(problem)
+    # The same problem one cycle later (no motion): its own solution, multipliers too.
+    assert all(np.array_equal(a, b) for a, b in zip(same, plan))
+    # No solution at this phase, the phase fell back to the reference policy, or the plan starts worse than
+    # case D: case D, every row cold.
+    ref = reference_plan(problem)
+    for g in (other_phase, after_failure, worse):
+        assert np.array_equal(g.X, ref.X) and np.array_equal(g.U, ref.U)
+        assert np.all(np.isnan(g.friction_multiplier)) and np.all(np.isnan(g.reach_multiplier))
+
+    # The rigid motion, checked point by point: x̂_0 lands on the new measurement's position and yaw; every
+    # position keeps its distance and bearing (turned) from it; world vectors turn; the rest is unchanged.
     turn = 0.7
     x1 = x0.copy()
     x1[[0, 1, 5]] = [2.0, 1.5, x0[5] + turn]
-    p_now = build_problem(x1, feet, "trot", 1, (1.0, 0.0, 0.0))
-    rng = np.random.default_rng(1)
-    plan = Guess(X=jnp.asarray(rng.normal(size=(9, 12))).at[0].set(x0), U=jnp.asarray(rng.normal(size=(8, 24))),
-                 friction_multiplier=jnp.asarray(rng.uniform(size=(8, 4, 4))),
-                 reach_multiplier=jnp.asarray(rng.uniform(size=(8, 4))))
-    fallback = jax.tree_util.tree_map(jnp.zeros_like, plan)
-    config = LoopConfig(seed="cycle")
-
-    @jax.jit
-    def seeds(p_then, p_now, plan, fallback):
-        empty = empty_cycle(8, plan.X.dtype, config)
-        memory = remember(empty, 1, p_then, plan, jnp.asarray(True))
-        failed = remember(empty, 1, p_then, plan, jnp.asarray(False))
-        return (from_cycle(memory, 1, p_now, fallback), from_cycle(memory, 0, p_now, fallback),
-                from_cycle(failed, 1, p_now, fallback), from_cycle(empty, 1, p_now, fallback))
-
-    moved, other_phase, after_failure, first = seeds(p_then, p_now, plan, fallback)
-    for g in (other_phase, after_failure, first):  # no solution at this phase one cycle earlier
-        assert all(np.array_equal(a, b) for a, b in zip(g, fallback))
-    # Rigid motion, checked point by point: x̂_0 lands on the new measurement's position and yaw; every
-    # position keeps its distance and bearing (turned) from it; world vectors turn; the rest is unchanged.
+    g = Guess(X=jnp.asarray(rng.normal(size=(9, 12))).at[0].set(x0), U=jnp.asarray(rng.normal(size=(8, 24))),
+              friction_multiplier=jnp.asarray(rng.uniform(size=(8, 4, 4))),
+              reach_multiplier=jnp.asarray(rng.uniform(size=(8, 4))))
+    moved = moved_plan(g, jnp.asarray(x0[[0, 1, 5]]), jnp.asarray(x1[[0, 1, 5]]))
     c, s_ = np.cos(turn), np.sin(turn)
     rot = np.array([[c, -s_], [s_, c]])
-    X, U = np.asarray(plan.X), np.asarray(plan.U).reshape(8, 4, 2, 3)
+    X, U = np.asarray(g.X), np.asarray(g.U).reshape(8, 4, 2, 3)
     mX, mU = np.asarray(moved.X), np.asarray(moved.U).reshape(8, 4, 2, 3)
     np.testing.assert_allclose(mX[0, [0, 1, 5]], x1[[0, 1, 5]], rtol=0, atol=1e-12)
     np.testing.assert_allclose(mX[:, :2] - x1[None, :2], (X[:, :2] - x0[None, :2]) @ rot.T, rtol=0, atol=1e-12)
@@ -432,8 +444,8 @@ def test_cycle_seed_moves_the_last_solution_at_the_phase():
     np.testing.assert_array_equal(mX[:, [2, 3, 4, 8, 9, 10, 11]], X[:, [2, 3, 4, 8, 9, 10, 11]])
     np.testing.assert_allclose(mU[..., :2], U[..., :2] @ rot.T, rtol=0, atol=1e-12)
     np.testing.assert_array_equal(mU[..., 2], U[..., 2])
-    np.testing.assert_array_equal(moved.friction_multiplier, plan.friction_multiplier)
-    np.testing.assert_array_equal(moved.reach_multiplier, plan.reach_multiplier)
+    np.testing.assert_array_equal(moved.friction_multiplier, g.friction_multiplier)
+    np.testing.assert_array_equal(moved.reach_multiplier, g.reach_multiplier)
 
 
 @pytest.fixture(scope="module")
@@ -453,8 +465,8 @@ def test_primal_dual_warm_start_runs_the_same_loop(case_d, seed):
     # On the steady trot every solve converges to the tolerance (1e-6) from either start to the
     # same optimum, so the applied plans, and with them the whole rollout, agree with the case-D
     # loop's to about that: starts differ in where the stopping test catches the iterates.
-    # Measured against case D: plans 1.1e-5 ("warm_dual"), 7.4e-6 ("cycle") and 2.2e-5 ("warm");
-    # final positions 1.6e-10, 1.4e-10 and 4.7e-10 m.  The bounds are about 5x the largest.  (Right
+    # Measured against case D: plans 1.1e-5 ("warm_dual"), 1.5e-6 ("cycle") and 2.2e-5 ("warm");
+    # final positions 1.6e-10, 3.0e-11 and 4.7e-10 m.  The bounds are about 5x the largest.  (Right
     # after a hard push they need not agree: the problem is not convex and another start can find
     # another local optimum.)
     np.testing.assert_allclose(log.plan_U, case_d.log.plan_U, rtol=0, atol=WARM_PLAN_TOL)
@@ -468,7 +480,7 @@ def test_primal_dual_warm_start_runs_the_same_loop(case_d, seed):
     again = jax.jit(lambda P, G: jax.lax.map(lambda a: solve(a[0], config.solver, a[1]), (P, G)))(problems, guesses)
     assert np.array_equal(np.asarray(again.iterations), np.asarray(log.iterations))
     np.testing.assert_allclose(again.U, log.plan_U, rtol=0, atol=1e-12)
-    # What the seeds save (12 solves): case D 91 iterations, "warm_dual" 71, "cycle" 49; "cycle" starts
+    # What the seeds save (12 solves): case D 91 iterations, "warm_dual" 71, "cycle" 48; "cycle" starts
     # its second gait cycle's solves from the first's solutions and its steady ones converge in 3.
     assert int(np.sum(log.iterations)) <= {"warm_dual": 75, "cycle": 52}[seed]
 

@@ -161,11 +161,13 @@ def test_real_time_iteration_recovers_from_the_paper_push(seed):
     speeds = np.asarray(log.measured)[(t >= 2.5) & np.asarray(log.running), 6]
     assert speeds.size and np.all(np.abs(speeds - 0.5) <= 0.05), speeds
     if seed == "cycle":
-        # No solve converges in one iteration here, yet each phase from the second gait cycle on starts from
-        # the iterate the same phase ran one cycle earlier (on_failure="iterate": the solver's plan ran), moved
-        # to the new measurement; the replay that time_solves uses rebuilds those seeds.
+        # No solve converges in one iteration here, yet a phase from the second gait cycle on starts from the
+        # iterate the same phase ran one cycle earlier (on_failure="iterate": the solver's plan ran), moved to
+        # the new measurement, wherever that starts no worse than case D; the replay that time_solves uses
+        # rebuilds those seeds.
         from jaxmpc._experiments import _replay_jit, prepare
-        from jaxmpc._seeds import moved_plan
+        from jaxmpc._seeds import moved_plan, reference_plan
+        from jaxmpc._solver import seed_objective
 
         assert not np.any(np.asarray(log.status) == jaxmpc.Status.SUCCESS)
         sc, cfg = prepare(scenario, config, batched=False)
@@ -174,8 +176,17 @@ def test_real_time_iteration_recovers_from_the_paper_push(seed):
         again = jax.jit(jax.vmap(lambda p, g: jaxmpc.solve(p, cfg.solver, g)))(problems, seeds)
         np.testing.assert_allclose(again.U, log.plan_U, rtol=0, atol=1e-9)
         origin = lambda x: jnp.asarray(x)[jnp.array([0, 1, 5])]  # noqa: E731
+        chosen = []
         for i in range(2, int(np.sum(np.asarray(log.running)))):
+            problem = jax.tree_util.tree_map(lambda a: a[i], problems)
             then = jaxmpc.Guess(X=log.plan_X[i - 2], U=log.plan_U[i - 2])
             moved = moved_plan(then, origin(log.measured[i - 2]), origin(log.measured[i]))
-            np.testing.assert_allclose(seeds.U[i], moved.U, rtol=0, atol=1e-12)
-            np.testing.assert_array_equal(seeds.reach_multiplier[i], log.plan_reach_multiplier[i - 2])
+            ref = reference_plan(problem)
+            chosen.append(bool(seed_objective(problem, cfg.solver, moved) <= seed_objective(problem, cfg.solver, ref)))
+            if chosen[-1]:
+                np.testing.assert_allclose(seeds.U[i], moved.U, rtol=0, atol=1e-12)
+                np.testing.assert_array_equal(seeds.reach_multiplier[i], log.plan_reach_multiplier[i - 2])
+            else:
+                np.testing.assert_array_equal(seeds.U[i], ref.U)
+                assert np.all(np.isnan(seeds.reach_multiplier[i]))
+        assert 0 < sum(chosen) < len(chosen)  # both kinds of start are checked (measured: 3 of 10 moved)
