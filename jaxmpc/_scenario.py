@@ -34,9 +34,9 @@ Array = jax.Array
 #: for the first solve and for the newly entering phase), or ``"warm_dual"``:
 #: the same with the previous solution's multipliers of (23)–(24) (a
 #: primal–dual warm start; the entering phase's rows start as inactive ones),
-#: or ``"cycle"``: the solution at the same gait phase one gait cycle earlier
-#: with its multipliers, moved to the new measurement (``"warm_dual"`` where
-#: there is none).  See :mod:`jaxmpc._seeds`.
+#: or ``"cycle"`` (the default): the solution at the same gait phase one gait
+#: cycle earlier with its multipliers, moved to the new measurement, where it
+#: starts no worse than case D (case D otherwise).  See :mod:`jaxmpc._seeds`.
 SEEDS = ("A", "B", "C", "D", "warm", "warm_dual", "cycle")
 LOGS = ("full", "summary")
 FAILURE_MODES = ("reference", "iterate")
@@ -68,9 +68,10 @@ class LoopConfig:
             ``max_footholds`` left ``None`` are sized for the gait(s) by
             :func:`resolve_config` (max over all phases).
         seed: one of :data:`SEEDS` (default ``"cycle"``: the solution at
-            the same gait phase one cycle earlier, which converges to the
-            case-D seed's optimum in fewer iterations).  Cases ``"A"``–``"C"``
-            also set R = 0 in the solve, as Table III does.
+            the same gait phase one cycle earlier where it starts no worse
+            than case D, which converges to the case-D seed's optimum in
+            fewer iterations).  Cases ``"A"``–``"C"`` also set R = 0 in the
+            solve, as Table III does.
         on_failure: ``"reference"`` (run ``u_ref`` after a failed solve) or
             ``"iterate"`` (run the last iterate if finite, else ``u_ref``).
         log: ``"full"`` (a :class:`PhaseRecord` per phase, stacked) or
