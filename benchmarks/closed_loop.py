@@ -178,7 +178,7 @@ def outcomes(stats) -> dict:
 
 def _merged(parts: list[dict]) -> dict:
     """:func:`outcomes` of several processes as one batch's."""
-    most = ("max_iterations", "roll", "pitch")
+    most = ("max_iterations", "roll", "pitch", "compile_s")
     return {k: (max if k in most else sum)(p[k] for p in parts) for k in parts[0]}
 
 
@@ -199,12 +199,15 @@ def _two_process_worker(core, batch, members, repeats, variant, conn):
     config = jaxmpc.LoopConfig(duration=DURATION, log="summary", solver=jaxmpc.SolverOptions(**solver_kw),
                                **loop_kw)
     scenario, config = prepare(scenario, config, batched=True)
+    t0 = time.perf_counter()
+    closed_loop_batch_jit.lower(scenario, config=config, chunk=1).compile()
+    compile_s = time.perf_counter() - t0
     out = jax.block_until_ready(closed_loop_batch_jit(scenario, config=config, chunk=1))
     conn.send("ready")
     assert conn.recv() == "go"
     for _ in range(repeats):
         out = jax.block_until_ready(closed_loop_batch_jit(scenario, config=config, chunk=1))
-    conn.send(outcomes(out.stats))
+    conn.send({**outcomes(out.stats), "compile_s": compile_s})
 
 
 def measure_two_processes(batch: int, repeats: int = 2, processes: int = 2, variant: int = 0) -> dict:
@@ -355,23 +358,27 @@ def _variant_table(variants: list[dict]) -> list[str]:
     lines = ["## Two processes: solver variants", "",
              f"Batch {base['batch']} on {base['processes']} processes pinned to one core each, `lax.map` in each, "
              "each variant compiled in its workers before the timed passes (mean of "
-             f"{base['repeats']}). *Unconverged*: solves whose status is not SUCCESS; for the capped SQP rows that "
+             f"{base['repeats']}). *Compile s*: `lower(...).compile()` of the variant's loop, timed in each worker, "
+             "the longer of the two. *Unconverged*: solves whose status is not SUCCESS; for the capped SQP rows that "
              "is by design (`on_failure=\"iterate\"`: the last iterate's plan is used). Errors are means over the "
              "settled samples, tracking cost the mean per rollout, roll and pitch the largest over the batch.", "",
-             "| solver | robot-s/s | wall s (mean) | ÷ case D | fallen | unconverged / solves | iterations mean (max) "
-             "| speed error m/s | velocity error m/s | tracking cost | max roll rad | max pitch rad | reach events |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| solver | robot-s/s | wall s (mean) | ÷ case D | compile s | fallen | unconverged / solves | iterations "
+             "mean (max) | speed error m/s | velocity error m/s | tracking cost | max roll rad | max pitch rad "
+             "| reach events |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for v in variants:
         samples = max(v["samples"], 1)
         lines.append(f"| {v['label']} | {v['robot_s_per_s']:.1f} | {v['median_s']:.3f} | "
-                     f"{v['robot_s_per_s'] / base['robot_s_per_s']:.2f} | {v['fallen']} | "
+                     f"{v['robot_s_per_s'] / base['robot_s_per_s']:.2f} | {v.get('compile_s', float('nan')):.1f} | "
+                     f"{v['fallen']} | "
                      f"{v['failures']} / {v['solves']} | {v['iterations'] / max(v['solves'], 1):.2f} "
                      f"({v['max_iterations']}) | {v['speed_error'] / samples:.4f} | "
                      f"{v['velocity_error'] / samples:.4f} | {v['tracking'] / max(v['rollouts'], 1):.4f} | "
                      f"{v['roll']:.3f} | {v['pitch']:.3f} | {v['reach']} |")
     default = next(v for v in variants if v["label"].endswith("(the default)"))
     lines += ["", f"The library's default seed: **{default['robot_s_per_s']:.1f} robot-s/s, "
-              f"{default['robot_s_per_s'] / TARGET:.2f}× the target** of {TARGET:,.0f}; against case D "
+              f"{default['robot_s_per_s'] / TARGET:.2f}× the target** of {TARGET:,.0f} (compile "
+              f"{default.get('compile_s', float('nan')):.1f} s); against case D "
               f"{_differences(default, base)}."]
     return lines + [""]
 
