@@ -26,7 +26,8 @@ worse than the reference policy of (18)–(21), whose footholds follow the
 measured velocity, and starting from them the solve can end in a worse local
 optimum (the problem is not convex): near the edge of recovery, sideways
 pushes that the case-D seed recovered from made the robot fall.  The
-objective decides, with no threshold to tune.
+objective decides, with no threshold to tune (``benchmarks/seeds.py``: the
+rollouts near the edge of recovery with each seed).
 """
 
 from __future__ import annotations
