@@ -173,16 +173,18 @@ def test_real_time_iteration_recovers_from_the_paper_push(seed):
         sc, cfg = prepare(scenario, config, batched=False)
         problems, seeds = _replay_jit(sc, log, config=cfg)
         # Solved from the replayed seeds, the loop's plans come back: the loop started from those seeds too.
-        again = jax.jit(jax.vmap(lambda p, g: jaxmpc.solve(p, cfg.solver, g)))(problems, seeds)
+        again = jax.jit(lambda P, G: jax.lax.map(lambda a: jaxmpc.solve(a[0], cfg.solver, a[1]), (P, G)))(problems,
+                                                                                                          seeds)
         np.testing.assert_allclose(again.U, log.plan_U, rtol=0, atol=1e-9)
         origin = lambda x: jnp.asarray(x)[jnp.array([0, 1, 5])]  # noqa: E731
         chosen = []
+        objective = jax.jit(lambda p, g: seed_objective(p, cfg.solver, g))
         for i in range(2, int(np.sum(np.asarray(log.running)))):
             problem = jax.tree_util.tree_map(lambda a: a[i], problems)
             then = jaxmpc.Guess(X=log.plan_X[i - 2], U=log.plan_U[i - 2])
             moved = moved_plan(then, origin(log.measured[i - 2]), origin(log.measured[i]))
             ref = reference_plan(problem)
-            chosen.append(bool(seed_objective(problem, cfg.solver, moved) <= seed_objective(problem, cfg.solver, ref)))
+            chosen.append(bool(objective(problem, moved) <= objective(problem, ref)))
             if chosen[-1]:
                 np.testing.assert_allclose(seeds.U[i], moved.U, rtol=0, atol=1e-12)
                 np.testing.assert_array_equal(seeds.reach_multiplier[i], log.plan_reach_multiplier[i - 2])
