@@ -164,7 +164,7 @@ class _Carry(NamedTuple):
     # controller memory
     yaw_prev: Array  # () last measured (unwrapped) yaw
     yaw_d: Array  # () desired yaw at the next solve
-    shifted: Guess  # previous applied plan shifted by one phase
+    shifted: Guess | None  # previous applied plan shifted by one phase (None with seed "cycle": unused)
     by_phase: CyclePlans | None  # seed "cycle": the last solution at each gait phase
     has_prev: Array  # () bool
     pushed: Array  # (P,) bool
@@ -361,7 +361,8 @@ def _after_solve(carry: _Carry, scenario: Scenario, config: LoopConfig, pre: _Pr
         phase=keep(jnp.where(wrap, 0, nxt), carry.phase).astype(jnp.int32),
         yaw_prev=keep(measured[5], carry.yaw_prev),
         yaw_d=keep(problem.xd[n_first, 5], carry.yaw_d),
-        shifted=jax.tree_util.tree_map(keep, shift_plan(plan, n_first), carry.shifted),
+        shifted=(None if carry.shifted is None else
+                 jax.tree_util.tree_map(keep, shift_plan(plan, n_first), carry.shifted)),
         by_phase=(None if carry.by_phase is None else
                   jax.tree_util.tree_map(keep, remember(carry.by_phase, carry.phase, problem, plan, solved.solved),
                                          carry.by_phase)),
@@ -447,7 +448,7 @@ def _initial_carry(scenario: Scenario, config: LoopConfig) -> _Carry:
         phase=jnp.zeros((), jnp.int32),
         yaw_prev=yaw0,
         yaw_d=yaw0,
-        shifted=empty_plan(T, dtype, config),
+        shifted=None if config.seed == "cycle" else empty_plan(T, dtype, config),
         by_phase=empty_cycle(T, dtype, config) if config.seed == "cycle" else None,
         has_prev=jnp.zeros((), bool),
         pushed=jnp.zeros(jnp.shape(scenario.pushes.times), bool),

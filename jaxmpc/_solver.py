@@ -30,7 +30,7 @@ from jaxmpc._implicit import converged, solve_implicit, solve_implicit_queue
 from jaxmpc._interior_point import run
 from jaxmpc._layout import encode, layout, required_sizes
 from jaxmpc._problem import Problem, max_violation, objective, translated, validate_problem
-from jaxmpc._rollout import decode
+from jaxmpc._rollout import cost, decode
 from jaxmpc._solver_types import Guess, Solution, SolverOptions, Status
 from jaxmpc._validation import check_array, check_type
 
@@ -151,8 +151,7 @@ def seed_objective(problem: Problem, options: SolverOptions, init: Guess):
     """The objective (11) a solve started from ``init`` starts at: its inputs rolled out from x̂_0 ((9)–(10))."""
     _, problem, init = _centred(problem, init._replace(friction_multiplier=None, reach_multiplier=None))
     lay, z0, _ = _start(problem, options, init)
-    X, U = decode(z0, problem, lay)
-    return objective(problem, X, U)
+    return cost(z0, problem, lay)
 
 
 def idle_solution(problem: Problem, options: SolverOptions, init: Guess | None, plan: Guess) -> Solution:
