@@ -347,7 +347,7 @@ def _add_reproduce(sub) -> None:
     p.add_argument("--doc", default=None, help="report path (default OUT/reproduction.md)")
     p.add_argument("--quick", action="store_true", help="short durations (smoke run)")
     p.add_argument("--only", action="append", default=None, metavar="NAME",
-                   help="run only this experiment (gaits, cases, push, ramp, turn); repeatable")
+                   help="run only this experiment (gaits, cases, push, ramp, turn, seed); repeatable")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

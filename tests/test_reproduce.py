@@ -14,6 +14,8 @@ import numpy as np
 import pytest
 
 from jaxmpc import _reproduce as rp
+from jaxmpc import _reproduce_experiments as ex
+from jaxmpc import _reproduce_report as rr
 from jaxmpc._experiments import simulate
 from jaxmpc._scenario import LoopConfig, make_pushes, ramp_commands, standing_start
 
@@ -23,14 +25,14 @@ CONFIG = LoopConfig(duration=3.0)  # as tests/test_closed_loop.py: one compiled 
 def test_recovery_time():
     t = np.arange(0.0, 5.0, 0.1)
     err = np.where((t >= 2.0) & (t < 3.05), 0.5, 0.01)  # pushed at 2 s, back under 0.1 from 3.1 s
-    assert rp.recovery_time(t, err, 2.0) == pytest.approx(1.1)
-    assert rp.recovery_time(t, np.full_like(t, 0.01), 2.0) == 0.0
-    assert math.isinf(rp.recovery_time(t, np.where(t >= 2.0, 0.5, 0.0), 2.0))  # never recovers
-    assert math.isinf(rp.recovery_time(t, err, 9.0))  # no sample after the push
+    assert ex.recovery_time(t, err, 2.0) == pytest.approx(1.1)
+    assert ex.recovery_time(t, np.full_like(t, 0.01), 2.0) == 0.0
+    assert math.isinf(ex.recovery_time(t, np.where(t >= 2.0, 0.5, 0.0), 2.0))  # never recovers
+    assert math.isinf(ex.recovery_time(t, err, 9.0))  # no sample after the push
 
 
 def test_turn_schedule_windows_lie_inside_the_turns():
-    commands, windows = rp._turn_schedule(12.0)
+    commands, windows = ex.turn_schedule(12.0)
     times, values = np.asarray(commands.times), np.asarray(commands.values)
     for t0, t1, rate in windows:
         assert t0 < t1
@@ -43,7 +45,7 @@ def test_division_series_of_a_rollout():
     sc = standing_start("trot", 1.0, pushes=make_pushes([np.inf], [[0.0, 0.0, 0.0]]),
                         commands=ramp_commands([1.0, 2.0], [[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]]))
     r = simulate(sc, CONFIG)
-    s = rp.division_series(r)
+    s = ex.division_series(r)
     n = 12 * CONFIG.divisions + 1  # t = 0 and every division end
     assert all(np.shape(v) == (n,) for v in s.values())
     np.testing.assert_allclose(s["t"][-1], CONFIG.duration)
@@ -57,15 +59,15 @@ def _fake_results():
     gait = {"fallen": False, "fall_time": math.inf, "mean_speed_error": 0.002, "max_abs_roll": 0.05,
             "max_abs_pitch": 0.1, "mean_pitch": 0.05, "reach_events": 0, "failures": 0, "iterations": 6.0}
     runs = {}
-    for g, v in rp._gait_runs():
-        for name in rp.VARIANTS:
+    for g, v in ex.gait_runs():
+        for name in ex.VARIANTS:
             runs[f"{g}@{v:g}/{name}"] = {**gait, "gait": g, "speed": v, "variant": name}
     runs["pronk@1/paper"].update(fallen=True, fall_time=18.4)
     runs["trot@2/body"].update(fallen=True, fall_time=6.9)
     case = {"fallen": False, "fall_time": math.inf, "mean_speed_error": 0.01, "failures": 0, "solves": 20,
             "iterations_mean": 6.0, "iterations_std": 1.0, "solve_ms_mean": 4.0, "solve_ms_std": 0.5,
             "solve_ms_median": 4.0}
-    cases = {f"{g}/{c}": {**case, "solve_ms_mean": 4.0 + "DCBA".index(c)} for g in rp.CASE_GAITS for c in "ABCD"}
+    cases = {f"{g}/{c}": {**case, "solve_ms_mean": 4.0 + "DCBA".index(c)} for g in ex.CASE_GAITS for c in "ABCD"}
     push = {f"{v:g}/phase{p}": {"speed": v, "phase": p, "push_time": 2.0, "fallen": False, "recovery_s": 0.8,
                                 "recovered": True, "peak_roll": 0.5, "peak_pitch": 0.3, "reach_events": 1}
             for v in (0.0, 0.5, 1.0) for p in (0, 1)}
@@ -77,15 +79,21 @@ def _fake_results():
                  "leans_into_turn": True},
         "right": {"commanded": -1.0, "mean_yaw_rate": -0.92, "mean_roll": 0.04, "peak_abs_roll": 0.2,
                   "leans_into_turn": True}}}
+    measures = {"fallen": False, "fall_time": math.inf, "mean_speed_error": 0.001, "max_abs_roll": 0.06,
+                "max_abs_pitch": 0.14, "failures": 0, "reach_events": 0, "iterations": 6.0}
+    seed = {"trot at 1 m/s": {"D": measures, "cycle": {**measures, "iterations": 4.0}},
+            "bound at 2 m/s": {"D": measures, "cycle": {**measures, "fallen": True, "fall_time": 3.04}},
+            "push, trot at 1 m/s, phase 0": {"D": {**measures, "mean_speed_error": 0.15, "recovered": True},
+                                             "cycle": {**measures, "mean_speed_error": 0.15, "recovered": False}}}
     return {"gaits": {"runs": runs}, "cases": {"runs": cases}, "push": {"runs": push}, "ramp": {"run": ramp},
-            "turn": {"run": turn}}
+            "turn": {"run": turn}, "seed": {"runs": seed, "paper_seed": "D", "default_seed": "cycle"}}
 
 
 def test_report_states_the_measured_numbers(tmp_path):
     doc = tmp_path / "docs" / "reproduction.md"
     doc.parent.mkdir()
     figures = tmp_path / "figures"
-    rp.write_report(_fake_results(), str(doc), figure_dir=str(figures), header=["# title", ""])
+    rr.write_report(_fake_results(), str(doc), figure_dir=str(figures), header=["# title", ""])
     text = doc.read_text()
     assert "| pronk | 1 | falls at 18.4 s |" in text
     assert "Without a fall: 12 of 13 runs with the paper's arm, 13 of 13 with the midpoint arm." in text
@@ -96,6 +104,18 @@ def test_report_states_the_measured_numbers(tmp_path):
     assert "](../figures/fig5_footfalls.png)" in text  # figures linked relative to the report
 
 
+def test_seed_section_flags_a_changed_conclusion(tmp_path):
+    doc = tmp_path / "reproduction.md"
+    rr.write_report(_fake_results(), str(doc), figure_dir=str(tmp_path), header=["# title", ""])
+    text = doc.read_text()
+    assert "| trot at 1 m/s | holds | 0.001 | 0.06 / 0.14 | 6.00 | holds | 0.001 | 0.06 / 0.14 | 4.00 | yes |" in text
+    assert "| bound at 2 m/s | holds |" in text and "| falls at 3.0 s |" in text
+    assert "| recovers |" in text and "| no fall, does not recover |" in text
+    assert text.count("| **no** |") == 2
+    assert "The same conclusion in 1 of 3 runs" in text
+    assert "6.00 (case D) and 5.33 (the default)" in text
+
+
 def test_unknown_experiment_is_rejected(tmp_path):
     with pytest.raises(ValueError, match="unknown experiments"):
         rp.reproduce(str(tmp_path), only=("fig12",), progress=False)
@@ -103,7 +123,7 @@ def test_unknown_experiment_is_rejected(tmp_path):
 
 def test_report_names_the_runs_the_body_rate_drops(tmp_path):
     doc = tmp_path / "reproduction.md"
-    rp.write_report(_fake_results(), str(doc), figure_dir=str(tmp_path), header=["# title", ""])
+    rr.write_report(_fake_results(), str(doc), figure_dir=str(tmp_path), header=["# title", ""])
     text = doc.read_text()
     # trot@2 falls with the body rate only; the paper-arm pronk also falls with Euler rates, so it is not named
     assert "hold with Euler rates: trot at 2 m/s (falls at 6.9 s; with Euler rates mean pitch 0.05 rad" in text
@@ -115,13 +135,13 @@ def test_provenance_names_the_commit_or_the_version(monkeypatch):
 
     from jaxmpc import __version__
 
-    assert rp.provenance().startswith(("commit ", f"jaxmpc {__version__}"))
+    assert rr.provenance().startswith(("commit ", f"jaxmpc {__version__}"))
 
     def no_git(*args, **kwargs):
         raise FileNotFoundError("git")
 
     monkeypatch.setattr(subprocess, "run", no_git)
-    assert rp.provenance() == f"jaxmpc {__version__} (not a git checkout)"
+    assert rr.provenance() == f"jaxmpc {__version__} (not a git checkout)"
 
 
 # The turning bound (Fig. 11) at --quick size: one 3 s rollout, the cheapest experiment
