@@ -17,6 +17,7 @@ import sys
 
 from jaxmpc._cli_flags import choices, flag_int, flag_number
 from jaxmpc._params import LEVER_ARMS
+from jaxmpc._scenario import SEEDS, LoopConfig
 from jaxmpc._simulator import ANGULAR_RATES
 from jaxmpc._validation import check_choice
 
@@ -179,6 +180,9 @@ def _add_run(sub) -> None:
     p.add_argument("--weights", default=None, metavar="FILE",
                    help="cost weights file (.toml or .npz with Q (12), R (24); e.g. a tuning's weights.toml); "
                         "default Table I")
+    p.add_argument("--seed", default=LoopConfig().seed, metavar=choices(SEEDS),
+                   help="how each solve starts: Table III case A-D (the paper's setting: D), or a warm start "
+                        "(cycle: the solution one gait cycle earlier, moved; see docs/closed_loop.md)")
     p.add_argument("--out", default="out", help="output folder (this run's files in it are replaced)")
     p.add_argument("--no-gif", action="store_true", help="skip the animation")
     p.add_argument("--time-solves", action="store_true",
@@ -269,7 +273,7 @@ def _cmd_run(args) -> int:
 
     from jaxmpc._experiments import json_ready, simulate, summary, time_solves
     from jaxmpc._files import atomic_write
-    from jaxmpc._scenario import LoopConfig, make_pushes, standing_start
+    from jaxmpc._scenario import make_pushes, standing_start
     from jaxmpc._gaits import get_gait
     from jaxmpc._solver_types import METHODS, SolverOptions
     from jaxmpc._plots import animate_rollout, plot_footfalls, plot_states
@@ -280,6 +284,7 @@ def _cmd_run(args) -> int:
     check_choice("--method", args.method, METHODS)
     check_choice("--lever-arm", args.lever_arm, LEVER_ARMS)
     check_choice("--angular-rate", args.angular_rate, ANGULAR_RATES)
+    check_choice("--seed", args.seed, SEEDS)
     if not math.isfinite(args.duration) or args.duration <= 0:
         raise ValueError(f"--duration must be a finite number > 0, got {args.duration}")
     _check_log_size(gait, args.duration)
@@ -301,9 +306,10 @@ def _cmd_run(args) -> int:
     scenario = scenario._replace(model=dataclasses.replace(scenario.model, arm_lag=LEVER_ARMS[args.lever_arm]))
     config = LoopConfig(n_phases=gait.n_phases, divisions=4, duration=args.duration,
                         angular_rate=args.angular_rate, log_plans=args.time_solves,  # plans: for the timing pass only
-                        solver=SolverOptions(method=args.method))
+                        seed=args.seed, solver=SolverOptions(method=args.method))
     print(f"jaxmpc run: {gait.name} at {args.speed} m/s, yaw rate {args.yaw_rate} rad/s, {args.duration} s, "
-          f"{args.lever_arm} lever arm, ω measured as {args.angular_rate} rates, {args.method} solver", flush=True)
+          f"{args.lever_arm} lever arm, ω measured as {args.angular_rate} rates, {args.method} solver, "
+          f"seed {args.seed}", flush=True)
     with _stage("compiling and simulating (compiled programs are cached for the next run)", bar=True):
         rollout = simulate(scenario, config, progress=sys.stderr.isatty())
     if args.time_solves:
@@ -312,6 +318,7 @@ def _cmd_run(args) -> int:
     s = json_ready(summary(rollout))
     s["pushes"] = _applied_pushes(rollout, pushes)
     s["method"] = args.method
+    s["seed"] = args.seed
     for p in s["pushes"]:
         if p["applied_at"] is None:
             print(f"jaxmpc run: warning: the push at {p['time']} s came after the last phase start and was not "

@@ -100,10 +100,15 @@ def _report_cases(res) -> list[str]:
             lines.append(f"| {g} | {case} | {out} | {r['solves']} | {r['failures']} | "
                          f"{r['iterations_mean']:.1f} ± {r['iterations_std']:.1f} | "
                          f"{r['solve_ms_mean']:.2f} ± {r['solve_ms_std']:.2f} |")
-    fastest = {g: min(CASES, key=lambda c: runs[f"{g}/{c}"]["solve_ms_mean"]) for g in CASE_GAITS}
-    steadiest = {g: min(CASES, key=lambda c: runs[f"{g}/{c}"]["solve_ms_std"]) for g in CASE_GAITS}
-    return lines + ["", "Fastest case per gait: " + ", ".join(f"{g} {c}" for g, c in fastest.items())
-                    + "; least variable: " + ", ".join(f"{g} {c}" for g, c in steadiest.items()) + ".", "",
+
+    def best(key):
+        return ", ".join(f"{g} {min(CASES, key=lambda c: runs[f'{g}/{c}'][key])}" for g in CASE_GAITS)
+
+    # Iteration counts do not depend on the machine's speed; solve times do (and differ between cases by
+    # less than they drift between runs where the iteration counts are close).
+    return lines + ["", f"Fastest case per gait: {best('solve_ms_mean')}; least variable: {best('solve_ms_std')}. "
+                    f"Fewest iterations per solve: {best('iterations_mean')}; least variable: "
+                    f"{best('iterations_std')}.", "",
                     "![case footsteps](fig6_case_footsteps.png)", "",
                     "![case solve times](fig7_case_solve_times.png)", ""]
 

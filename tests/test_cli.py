@@ -21,6 +21,7 @@ def test_run_writes_summary_plots_and_gif(tmp_path, capsys):
                 "reach_events"):
         assert key in s, key
     assert s["fallen"] is False and s["solves"] == 6
+    assert s["seed"] == "cycle"  # LoopConfig's default
     assert s["solve_ms"]["source"] == "per_solve" and 0 < s["solve_ms"]["median"] < 1e3
     for name in ("states.png", "footfalls.png", "animation.gif"):
         assert (out / name).stat().st_size > 1000, name
@@ -65,6 +66,7 @@ def test_run_with_the_sqp_solver(tmp_path, capsys):
     (["run", "--duration", "-1"], "duration"),
     (["run", "--push", "1.0:1,2"], "--push"),
     (["reproduce", "--only", "fig12", "--no-progress"], "unknown experiments"),
+    (["run", "--seed", "E"], "--seed"),
 ])
 def test_run_bad_arguments(argv, match, capsys, tmp_path):
     assert main(argv + ["--out", str(tmp_path)]) == 2

@@ -67,7 +67,7 @@ def _fake_results():
     case = {"fallen": False, "fall_time": math.inf, "mean_speed_error": 0.01, "failures": 0, "solves": 20,
             "iterations_mean": 6.0, "iterations_std": 1.0, "solve_ms_mean": 4.0, "solve_ms_std": 0.5,
             "solve_ms_median": 4.0}
-    cases = {f"{g}/{c}": {**case, "solve_ms_mean": 4.0 + "DCBA".index(c)} for g in ex.CASE_GAITS for c in "ABCD"}
+    cases = {f"{g}/{c}": {**case, "solve_ms_mean": 4.0 + "DCBA".index(c), "iterations_mean": 6.0 + "BDCA".index(c)} for g in ex.CASE_GAITS for c in "ABCD"}
     push = {f"{v:g}/phase{p}": {"speed": v, "phase": p, "push_time": 2.0, "fallen": False, "recovery_s": 0.8,
                                 "recovered": True, "peak_roll": 0.5, "peak_pitch": 0.3, "reach_events": 1}
             for v in (0.0, 0.5, 1.0) for p in (0, 1)}
@@ -100,6 +100,7 @@ def test_report_states_the_measured_numbers(tmp_path):
     assert "| trot | 2 | falls at 6.9 s |" in text
     assert "Without a fall: 12 of 13 runs with the body rate." in text
     assert "Fastest case per gait: trot D, bound D, rotary_gallop D" in text
+    assert "Fewest iterations per solve: trot B, bound B, rotary_gallop B" in text
     assert "| 6.7 |" in text and "+0.930" in text
     assert "](../figures/fig5_footfalls.png)" in text  # figures linked relative to the report
 
