@@ -81,15 +81,29 @@ def call(jitted, *args, **static):
 
 
 def _compile(jitted, args, static):
-    """Compiled here, never taken from JAX's persistent cache: an executable loaded from that cache
-    serialises without its kernels, and the program loaded from such a file fails when it runs
-    ("Function ... not found")."""
+    """Compiled here and now, never taken from a cache.
+
+    An executable that JAX's persistent cache gave serialises without its kernels, and the program
+    loaded from such a file fails when it runs ("Function ... not found").  It can come from that cache
+    directly, or through this process's own caches when the same program already ran here (its first
+    compile a hit).  So the compile is of a new function that calls the same one (nothing of it in this
+    process's caches yet), with the persistent cache switched off; whether that cache is used is
+    decided once per process, so its state is reset around the switch
+    (``jax.experimental.compilation_cache``; the next compile elsewhere starts it again).
+    """
+    from jax.experimental.compilation_cache import compilation_cache
+
+    fun = jitted.__wrapped__
+    # A new function object: JAX's caches of traces, lowerings and executables key on the function.
+    fresh = jax.jit(functools.wraps(fun)(lambda *a, **k: fun(*a, **k)), static_argnames=tuple(static))
     before = jax.config.jax_enable_compilation_cache
     jax.config.update("jax_enable_compilation_cache", False)
+    compilation_cache.reset_cache()
     try:
-        return jitted.trace(*args, **static).lower().compile()
+        return fresh.trace(*args, **static).lower().compile()
     finally:
         jax.config.update("jax_enable_compilation_cache", before)
+        compilation_cache.reset_cache()
 
 
 def _key(jitted, leaves, tree, static_text: str) -> str:

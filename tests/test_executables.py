@@ -102,7 +102,8 @@ def test_a_damaged_file_is_compiled_again_and_replaced(tmp_path, compiles):
         size = path.stat().st_size
         path.write_bytes(b"not an executable")
         out = _fresh_call(program, A, B, scale=5.0)
-        assert len(compiles) == 2 and path.stat().st_size == size
+        # replaced by the program again (the two compiles' serialised metadata can differ by a few bytes)
+        assert len(compiles) == 2 and abs(path.stat().st_size - size) <= 0.01 * size
         _fresh_call(program, A, B, scale=5.0)
         assert len(compiles) == 2
     _same(out, program(A, B, scale=5.0))
@@ -119,13 +120,16 @@ def test_the_folder_keeps_the_newest_programs(tmp_path, monkeypatch):
     assert len(kept) == 2 and oldest not in kept
 
 
-def test_a_fresh_process_runs_a_loaded_program(tmp_path):
+@pytest.mark.parametrize("keep", ["keep", "run-then-keep"])
+def test_a_fresh_process_runs_a_loaded_program(tmp_path, keep):
     """Three processes with JAX's persistent cache on, as the command line has it: the first fills that
-    cache, the second compiles and keeps the program, the third loads it and lowers nothing itself.
+    cache, the second compiles and keeps the program (``run-then-keep``: after running it as a plain jit,
+    its executable from that cache), the third loads it and lowers nothing itself.
 
     Two ways the third would fail: XLA's LAPACK kernels unbound (they are bound when a linear-algebra
     operation is first lowered: the process crashes), and a program kept from an executable that JAX's
-    cache gave (it serialises without its kernels: "Function ... not found" when it runs)."""
+    cache gave, directly or through the process's own caches after a plain run (it serialises without
+    its kernels: "Function ... not found" when it runs; both cases checked to fail so)."""
     script = tmp_path / "kept.py"
     script.write_text(textwrap.dedent(f"""
         import sys
@@ -144,16 +148,19 @@ def test_a_fresh_process_runs_a_loaded_program(tmp_path):
         if sys.argv[1] == "fill":
             out = jax.jit(f)(a)
         else:
+            if sys.argv[1] == "run-then-keep":
+                jax.jit(f)(a)
             with _executables.kept_in({str(tmp_path / "kept")!r}):
                 out = _executables.call(jax.jit(f), a)
         print(len(traces), repr(np.asarray(out).tobytes()))
     """))
     runs = [subprocess.run([sys.executable, str(script), arg], capture_output=True, text=True, timeout=300)
-            for arg in ("fill", "keep", "load")]
+            for arg in ("fill", keep, "load")]
     for run in runs:
         assert run.returncode == 0, run.stderr[-2000:]
     (_, filled), (traced, first), (again, second) = (r.stdout.split(" ", 1) for r in runs)
-    assert (traced, again) == ("1", "0") and filled == first == second
+    # run-then-keep traces twice: the plain run, then the kept compile (a new function, see _compile)
+    assert (traced, again) == ("1" if keep == "keep" else "2", "0") and filled == first == second
 
 
 def test_simulate_runs_its_kept_programs(tmp_path, compiles):
