@@ -181,8 +181,9 @@ def _add_run(sub) -> None:
                    help="cost weights file (.toml or .npz with Q (12), R (24); e.g. a tuning's weights.toml); "
                         "default Table I")
     p.add_argument("--seed", default=LoopConfig().seed, metavar=choices(SEEDS),
-                   help="how each solve starts: Table III case A-D (the paper's setting: D), or a warm start "
-                        "(cycle: the solution one gait cycle earlier, moved; see docs/closed_loop.md)")
+                   help="how each solve starts: Table III case A-D (the paper's setting: D; A-C also set R = 0), "
+                        "or a warm start (warm: the previous plan shifted, warm_dual: with its multipliers, cycle: "
+                        "the solution one gait cycle earlier, moved; see docs/closed_loop.md)")
     p.add_argument("--out", default="out", help="output folder (this run's files in it are replaced)")
     p.add_argument("--no-gif", action="store_true", help="skip the animation")
     p.add_argument("--time-solves", action="store_true",

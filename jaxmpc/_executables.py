@@ -57,8 +57,9 @@ def call(jitted, *args, **static):
     """``jitted(*args, **static)``, from a kept executable when :func:`kept_in` names a folder.
 
     ``jitted`` is a module-level ``jax.jit`` of a module-level function (its
-    module and name identify it); ``static`` are its static arguments (by
-    name), ``args`` its array arguments.  Bit for bit the same result as
+    module and name identify it) with no jit options but ``static_argnames``
+    (the kept compile jits the function anew with those alone); ``static``
+    are its static arguments (by name), ``args`` its array arguments.  Bit for bit the same result as
     ``jitted`` (the same program).  Kept only in one process with one device.
     """
     leaves, tree = jax.tree_util.tree_flatten(args)
@@ -97,9 +98,9 @@ def _compile(jitted, args, static):
     # A new function object: JAX's caches of traces, lowerings and executables key on the function.
     fresh = jax.jit(functools.wraps(fun)(lambda *a, **k: fun(*a, **k)), static_argnames=tuple(static))
     before = jax.config.jax_enable_compilation_cache
-    jax.config.update("jax_enable_compilation_cache", False)
-    compilation_cache.reset_cache()
     try:
+        jax.config.update("jax_enable_compilation_cache", False)
+        compilation_cache.reset_cache()
         return fresh.trace(*args, **static).lower().compile()
     finally:
         jax.config.update("jax_enable_compilation_cache", before)

@@ -3,7 +3,7 @@ reproduction's figures (SPEC §9: Figs. 6, 7, 10 and 11).
 
 The rollout plots take a :class:`~jaxmpc.Rollout` simulated with
 ``log="full"`` (``index=`` picks one member of a batched rollout); the
-reproduction's figures take what :mod:`jaxmpc._reproduce` measured from such
+reproduction's figures take what :mod:`jaxmpc._reproduce_experiments` measured from such
 rollouts (:func:`trajectory`, :func:`touchdown_footholds` and the time series
 built from them).  Every plot writes one file.  Figures are built on
 :class:`matplotlib.figure.Figure` with the Agg canvas directly: no pyplot, no
@@ -419,7 +419,7 @@ def plot_series(series, top, bottom, path, *, title: str, reference=None) -> str
 
     Args:
         series: mapping with times ``"t"`` (s) and the keys named in ``top``
-            and ``bottom``, e.g. :func:`jaxmpc._reproduce.division_series`.
+            and ``bottom``, e.g. :func:`jaxmpc._reproduce_experiments.division_series`.
         top: keys drawn on the upper panel.
         bottom: keys of angles (rad) drawn on the lower panel, in degrees.
         path: output image file.

@@ -346,7 +346,7 @@ def _exp_seed(sizes: ExperimentSizes, out: str, log: Callable) -> dict:
     groups.append((["turn, bound at 2 m/s"], [_turn_scenario(sizes)], dict(duration=sizes.turn), [None]))
     runs: dict[str, dict] = {}
     for names, scenarios, config, pushes in groups:
-        for seed in (PAPER_SEED, default):
+        for seed in dict.fromkeys((PAPER_SEED, default)):  # once if the default were case D itself
             rollouts = _batch(scenarios, LoopConfig(**config, seed=seed))
             for name, r, t_push in zip(names, rollouts, pushes):
                 runs.setdefault(name, {})[seed] = _seed_measures(r, t_push)

@@ -160,10 +160,13 @@ def _seed_cells(run) -> str:
 
 
 def _verdict(run) -> tuple:
-    """What the report concludes from a run: fell (and when, to 0.1 s), held its speed, recovered from a push."""
+    """What the report concludes from a run, as its cell shows it: fell (and when, to 0.1 s); else recovered from
+    its push (a pushed run), or held its speed."""
     if run["fallen"]:
         return ("falls", round(run["fall_time"], 1))
-    return ("holds" if run["mean_speed_error"] <= SPEED_TOL else "no fall", run.get("recovered"))
+    if "recovered" in run:
+        return ("recovers", run["recovered"])
+    return ("holds" if run["mean_speed_error"] <= SPEED_TOL else "no fall",)
 
 
 def _same_conclusion(a, b) -> bool:
@@ -175,11 +178,14 @@ def _report_seed(res) -> list[str]:
     lines = [f"| {name} | {_seed_cells(r[paper])} | {_seed_cells(r[default])} | "
              f"{'yes' if _same_conclusion(r[paper], r[default]) else '**no**'} |" for name, r in runs.items()]
     same = sum(_same_conclusion(r[paper], r[default]) for r in runs.values())
-    worst = max(abs(r[paper]["mean_speed_error"] - r[default]["mean_speed_error"]) for r in runs.values())
+    # A run that falls within its first second has no speed error (NaN): the largest difference is over the others.
+    gaps = [abs(r[paper]["mean_speed_error"] - r[default]["mean_speed_error"]) for r in runs.values()
+            if not (r[paper]["fallen"] or r[default]["fallen"])]
+    worst = f"{max(gaps):.2g} m/s" if gaps else "— (every run fell)"
     its = {seed: sum(r[seed]["iterations"] for r in runs.values()) / len(runs) for seed in (paper, default)}
     return lines + ["", f"The same conclusion in {same} of {len(runs)} runs; mean |speed error| differs by at "
-                    f"most {worst:.2g} m/s; iterations per solve, averaged over the runs: {its[paper]:.2f} "
-                    f"(case {paper}) and {its[default]:.2f} (the default).", ""]
+                    f"most {worst} over the runs that fell with neither seed; iterations per solve, averaged over "
+                    f"the runs: {its[paper]:.2f} (case {paper}) and {its[default]:.2f} (the default).", ""]
 
 
 def provenance() -> str:
@@ -261,7 +267,8 @@ _SECTIONS = {
         "default (`LoopConfig().seed`, `\"cycle\"`) starts each solve from the solution at the same gait phase "
         "one gait cycle earlier, moved with the robot, where that scores no worse than case D "
         "(docs/closed_loop.md): a warm start of the same problems. Here the gait (paper arm), push, ramp and "
-        "turn runs are run again with both seeds; a conclusion is the run's verdict (holds, falls, recovers).",
+        "turn runs are run again with both seeds; a conclusion is the run's verdict: holds its speed, or "
+        "recovers from its push, or falls (a fall 0.1 s earlier or later is another conclusion).",
         ("run", "case D", "speed error", "max roll / pitch (rad)", "iterations per solve", "default seed",
          "speed error", "max roll / pitch (rad)", "iterations per solve", "same conclusion"), _report_seed),
 }

@@ -67,7 +67,8 @@ def _fake_results():
     case = {"fallen": False, "fall_time": math.inf, "mean_speed_error": 0.01, "failures": 0, "solves": 20,
             "iterations_mean": 6.0, "iterations_std": 1.0, "solve_ms_mean": 4.0, "solve_ms_std": 0.5,
             "solve_ms_median": 4.0}
-    cases = {f"{g}/{c}": {**case, "solve_ms_mean": 4.0 + "DCBA".index(c), "iterations_mean": 6.0 + "BDCA".index(c)} for g in ex.CASE_GAITS for c in "ABCD"}
+    cases = {f"{g}/{c}": {**case, "solve_ms_mean": 4.0 + "DCBA".index(c), "iterations_mean": 6.0 + "BDCA".index(c)}
+             for g in ex.CASE_GAITS for c in "ABCD"}
     push = {f"{v:g}/phase{p}": {"speed": v, "phase": p, "push_time": 2.0, "fallen": False, "recovery_s": 0.8,
                                 "recovered": True, "peak_roll": 0.5, "peak_pitch": 0.3, "reach_events": 1}
             for v in (0.0, 0.5, 1.0) for p in (0, 1)}
@@ -81,7 +82,13 @@ def _fake_results():
                   "leans_into_turn": True}}}
     measures = {"fallen": False, "fall_time": math.inf, "mean_speed_error": 0.001, "max_abs_roll": 0.06,
                 "max_abs_pitch": 0.14, "failures": 0, "reach_events": 0, "iterations": 6.0}
-    seed = {"trot at 1 m/s": {"D": measures, "cycle": {**measures, "iterations": 4.0}},
+    early = {**measures, "fallen": True, "fall_time": 0.7, "mean_speed_error": math.nan}  # no speed error
+    pushed = {**measures, "recovered": True}
+    seed = {"stand at 1 m/s": {"D": early, "cycle": early},
+            "trot at 1 m/s": {"D": measures, "cycle": {**measures, "iterations": 4.0}},
+            # both recover: the speed errors either side of the gait table's 0.05 m/s do not make a difference
+            "push, trot at 0.5 m/s, phase 1": {"D": {**pushed, "mean_speed_error": 0.045},
+                                               "cycle": {**pushed, "mean_speed_error": 0.055}},
             "bound at 2 m/s": {"D": measures, "cycle": {**measures, "fallen": True, "fall_time": 3.04}},
             "push, trot at 1 m/s, phase 0": {"D": {**measures, "mean_speed_error": 0.15, "recovered": True},
                                              "cycle": {**measures, "mean_speed_error": 0.15, "recovered": False}}}
@@ -113,8 +120,8 @@ def test_seed_section_flags_a_changed_conclusion(tmp_path):
     assert "| bound at 2 m/s | holds |" in text and "| falls at 3.0 s |" in text
     assert "| recovers |" in text and "| no fall, does not recover |" in text
     assert text.count("| **no** |") == 2
-    assert "The same conclusion in 1 of 3 runs" in text
-    assert "6.00 (case D) and 5.33 (the default)" in text
+    assert "The same conclusion in 3 of 5 runs; mean |speed error| differs by at most 0.01 m/s" in text
+    assert "6.00 (case D) and 5.60 (the default)" in text
 
 
 def test_unknown_experiment_is_rejected(tmp_path):
