@@ -112,6 +112,20 @@ def division_series(rollout: Rollout) -> dict[str, np.ndarray]:
             "desired_speed": desired}
 
 
+def _run_measures(s) -> dict:
+    """What every closed-loop run of the report records from its ``summary``."""
+    return {"fallen": bool(s["fallen"]), "fall_time": float(s["fall_time"]),
+            "mean_speed_error": float(s["mean_speed_error"]), "max_abs_roll": float(s["max_abs_roll"]),
+            "max_abs_pitch": float(s["max_abs_pitch"]), "reach_events": int(s["reach_events"]),
+            "failures": int(s["failures"]), "iterations": float(s["iterations"]["mean"])}
+
+
+def _recovery(fallen: bool, series: dict, t_push: float) -> tuple[float, bool]:
+    """``(recovery time, recovered)`` of a pushed run: no fall and back within RECOVERY_TIME."""
+    rec = recovery_time(series["t"], series["speed_error"], t_push)
+    return rec, (not fallen) and rec <= RECOVERY_TIME
+
+
 def recovery_time(t, error, t_push, threshold=RECOVERY_SPEED) -> float:
     """Time after ``t_push`` from which ``|error|`` stays below ``threshold`` (inf if it never does).
 
@@ -166,12 +180,8 @@ def _exp_gaits(sizes: ExperimentSizes, out: str, log: Callable) -> dict:
         settled = series["t"] >= 1.0
         results[f"{g}@{v:g}/{arm}"] = {
             "gait": g, "speed": v, "arm": VARIANTS[arm][0], "angular_rate": VARIANTS[arm][1],
-            "variant": arm, "duration": sizes.gaits, "fallen": bool(s["fallen"]),
-            "fall_time": float(s["fall_time"]), "mean_speed_error": float(s["mean_speed_error"]),
-            "max_abs_roll": float(s["max_abs_roll"]), "max_abs_pitch": float(s["max_abs_pitch"]),
+            "variant": arm, "duration": sizes.gaits, **_run_measures(s),
             "mean_pitch": float(np.mean(series["pitch"][settled])) if np.any(settled) else math.nan,
-            "reach_events": int(s["reach_events"]), "failures": int(s["failures"]),
-            "iterations": float(s["iterations"]["mean"]),
         }
     fig5 = {g: members[(g, 1.0, "paper")] for g in ("trot", "bound", "rotary_gallop")}
     plot_footfalls(fig5, os.path.join(out, "fig5_footfalls.png"))
@@ -225,10 +235,10 @@ def _exp_push(sizes: ExperimentSizes, out: str, log: Callable) -> dict:
         s = summary(r)
         series = division_series(r)
         after = series["t"] >= t_push
-        rec = recovery_time(series["t"], series["speed_error"], t_push)
+        rec, recovered = _recovery(bool(s["fallen"]), series, t_push)
         results[f"{speed:g}/phase{phase}"] = {
             "speed": speed, "phase": phase, "push_time": t_push, "fallen": bool(s["fallen"]),
-            "recovery_s": rec, "recovered": (not s["fallen"]) and rec <= RECOVERY_TIME,
+            "recovery_s": rec, "recovered": recovered,
             "peak_roll": float(np.max(np.abs(series["roll"][after]))),
             "peak_pitch": float(np.max(np.abs(series["pitch"][after]))),
             "reach_events": int(s["reach_events"]),
@@ -312,15 +322,9 @@ def _exp_turn(sizes: ExperimentSizes, out: str, log: Callable) -> dict:
 
 
 def _seed_measures(r: Rollout, t_push: float | None = None) -> dict:
-    s = summary(r)
-    out = {"fallen": bool(s["fallen"]), "fall_time": float(s["fall_time"]),
-           "mean_speed_error": float(s["mean_speed_error"]), "max_abs_roll": float(s["max_abs_roll"]),
-           "max_abs_pitch": float(s["max_abs_pitch"]), "failures": int(s["failures"]),
-           "reach_events": int(s["reach_events"]), "iterations": float(s["iterations"]["mean"])}
+    out = _run_measures(summary(r))
     if t_push is not None:
-        series = division_series(r)
-        out["recovered"] = (not out["fallen"]) and recovery_time(series["t"], series["speed_error"],
-                                                                 t_push) <= RECOVERY_TIME
+        out["recovered"] = _recovery(out["fallen"], division_series(r), t_push)[1]
     return out
 
 
