@@ -21,7 +21,10 @@ compile); two workers at a time.
    an interface): cold-start multipliers, initial slack floor, Gauss–Newton damping, the two tests
    that replace an exact direction by the Gauss–Newton one, the end-game
    blend, and the exact Hessian removed altogether (Gauss–Newton every
-   iteration).
+   iteration); the fraction to the boundary; and other fallbacks than damped
+   Gauss–Newton where ∇²L is indefinite (an inertia-correcting shift as
+   IPOPT's, the saddle-free absolute eigenvalues, the positive part of the
+   dynamics curvature).
 3. Warm starts: 100 trot problems, each solved once, then a similar problem
    (same gait, phase and command, the measured state moved by up to 5 mm,
    0.02 rad, 0.05 m/s, 0.05 rad/s) solved cold, from the first solution's
@@ -76,6 +79,19 @@ VARIANTS = {
                           "Gauss–Newton direction, not the blend θ = 0.75", {}, {"_ENDGAME_COMPLEMENTARITY": -1.0}),
     "gauss-newton only": ("no exact Hessian: the damped Gauss–Newton direction every iteration", {},
                           {"_ENDGAME_COMPLEMENTARITY": -1.0}),
+    "blend always": ("the blend θ = 0.75 tried wherever ∇²L is indefinite, not only in the end game", {},
+                     {"_ENDGAME_COMPLEMENTARITY": float("inf")}),
+    "blend 0.5 always": ("… with θ = 0.5", {}, {"_ENDGAME_COMPLEMENTARITY": float("inf"), "_ENDGAME_THETA": 0.5}),
+    "multipliers ×3": ("cold-start multipliers 300 and 900", {}, {"_FRICTION_MULTIPLIER": 300.0,
+                                                                  "_REACH_MULTIPLIER": 900.0}),
+    "fraction 0.99": ("smallest fraction to the boundary τ 0.99 (default 0.995)", {"step_fraction": 0.99}, {}),
+    "fraction 0.9999": ("τ 0.9999", {"step_fraction": 0.9999}, {}),
+    "shifted exact": ("fallback: the exact matrix shifted, M + δI with δ = 1.5 max(0, −λ_min(M)) + 0.1 (an "
+                      "inertia correction, as IPOPT's), instead of damped Gauss–Newton", {}, {}),
+    "saddle-free": ("fallback: the exact matrix with its eigenvalues replaced by their absolute values (at least "
+                    "1), instead of damped Gauss–Newton", {}, {}),
+    "positive dynamics curvature": ("fallback: the Gauss–Newton matrix plus the positive part of the dynamics "
+                                    "curvature H_dyn (+ proximal term, damping δ = 1)", {}, {}),
 }
 
 
@@ -108,6 +124,22 @@ def worker(name: str) -> dict:
         setattr(ip, key, value)
     if name == "gauss-newton only":
         ip.NewtonMatrices.exact = lambda self: self.base * jnp.nan  # never factorises: Gauss–Newton is taken
+    # Other fallbacks where the exact matrix does not factorise (NewtonMatrices.gauss_newton replaced).
+    if name == "shifted exact":
+        def fallback(self):
+            M = self.exact()
+            return M + (1.5 * jnp.maximum(0.0, -jnp.linalg.eigvalsh(M)[0]) + 0.1) * jnp.eye(M.shape[0], dtype=M.dtype)
+        ip.NewtonMatrices.gauss_newton = fallback
+    if name == "saddle-free":
+        def fallback(self):
+            w, V = jnp.linalg.eigh(self.exact())
+            return (V * jnp.maximum(jnp.abs(w), 1.0)) @ V.T
+        ip.NewtonMatrices.gauss_newton = fallback
+    if name == "positive dynamics curvature":
+        def fallback(self):
+            w, V = jnp.linalg.eigh(self.h_dyn + self.prox)
+            return self.base + (V * jnp.maximum(w, 0.0)) @ V.T + self.damping
+        ip.NewtonMatrices.gauss_newton = fallback
     options = jaxmpc.SolverOptions(**fields)
     out = {}
     for g, gait in enumerate(GAITS):
@@ -220,7 +252,8 @@ def main(argv=None) -> int:
         f"{N_PROBLEMS} perturbed trot and {N_PROBLEMS} perturbed bound problems (N = 2, K = 4; speeds U(0, 2.5) m/s, "
         "yaw rates U(−1.5, 1.5) rad/s, random phase, `scenario_problem`'s perturbation), float64, cold from the "
         "case-D seed, `solve_problem(..., chunk=1)`; each variant in its own process. Internal constants are "
-        "`jaxmpc._interior_point`'s, patched before tracing (a study, not an interface).", "",
+        "`jaxmpc._interior_point`'s, patched before tracing (a study, not an interface); the fallback variants "
+        "replace `NewtonMatrices.gauss_newton`, so they are taken exactly where damped Gauss–Newton would be.", "",
         "| variant | what changes | trot mean | trot p99 / max | trot SUCCESS | bound mean | bound p99 / max "
         "| bound SUCCESS |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name, (what, _, _) in VARIANTS.items():
