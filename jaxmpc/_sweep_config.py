@@ -38,6 +38,7 @@ import numpy as np
 
 from jaxmpc._files import read_toml
 from jaxmpc._gaits import GAITS
+from jaxmpc._scenario import SEEDS, LoopConfig
 from jaxmpc._validation import check_choice, check_int
 
 __all__ = ["DISTRIBUTIONS", "Dist", "Disturbances", "Mismatch", "Noise", "PushSpec", "SweepConfig",
@@ -191,6 +192,9 @@ class SweepConfig:
         duration: simulated time of each rollout, s.
         samples: number of rollouts.
         seed: the draws of rollout i depend only on ``(seed, i)``.
+        start: where each closed-loop solve starts, one of :data:`jaxmpc.SEEDS`
+            (``LoopConfig.seed``: Table III's cases A–D, where A–C also set
+            R = 0, or a warm start; default ``LoopConfig``'s).
         chunk: rollouts per compiled call (one program for every chunk).
         push, mismatch, noise: the disturbance distributions.
         weights: optional path of a weights file (``.npz`` or ``.toml`` with
@@ -205,6 +209,7 @@ class SweepConfig:
     duration: float = 5.0
     samples: int = 1000
     seed: int = 0
+    start: str = LoopConfig().seed
     chunk: int = DEFAULT_CHUNK
     push: PushSpec = PushSpec()
     mismatch: Mismatch = Mismatch()
@@ -262,6 +267,7 @@ def validate_sweep_config(c: SweepConfig) -> None:
     _number("sweep.duration", c.duration, low=0.0, high=600.0, low_open=True)
     check_int("sweep.samples", c.samples, low=1, high=10**8)
     check_int("sweep.seed", c.seed, low=0, high=2**63 - 1)
+    check_choice("sweep.start", c.start, SEEDS)
     check_int("sweep.chunk", c.chunk, low=1, high=65536)
     _number("sweep.recover_speed", c.recover_speed, low=0.0, low_open=True)
     check_choice("push.time_unit", c.push.time_unit, TIME_UNITS)
@@ -297,7 +303,8 @@ def _range_text(low, high, low_open) -> str:
 # ---------------------------------------------------------------------------
 
 _SECTIONS = {
-    "sweep": ("gait", "speed", "yaw_rate", "duration", "samples", "seed", "chunk", "weights", "recover_speed"),
+    "sweep": ("gait", "speed", "yaw_rate", "duration", "samples", "seed", "start", "chunk", "weights",
+              "recover_speed"),
     "push": ("impulse", "direction", "vertical", "angular", "time", "time_unit"),
     "mismatch": ("mass", "inertia"),
     "noise": ("velocity", "roll", "pitch", "height"),
@@ -364,7 +371,8 @@ def sweep_config_to_toml(c: SweepConfig) -> str:
     """The TOML text of ``c`` (read back by :func:`load_sweep_config` to an equal config)."""
     lines = ["[sweep]", f"gait = {c.gait!r}".replace("'", '"'), f"speed = {float(c.speed)!r}",
              f"yaw_rate = {float(c.yaw_rate)!r}", f"duration = {float(c.duration)!r}", f"samples = {int(c.samples)}",
-             f"seed = {int(c.seed)}", f"chunk = {int(c.chunk)}", f"recover_speed = {float(c.recover_speed)!r}"]
+             f"seed = {int(c.seed)}", f'start = "{c.start}"', f"chunk = {int(c.chunk)}",
+             f"recover_speed = {float(c.recover_speed)!r}"]
     if c.weights is not None:
         lines.append('weights = "' + c.weights.replace("\\", "\\\\").replace('"', '\\"') + '"')
     p = c.push

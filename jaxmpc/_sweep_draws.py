@@ -117,8 +117,8 @@ def phase_speed_error(record: PhaseRecord):
 def loop_config(config: SweepConfig) -> LoopConfig:
     """The resolved closed-loop configuration of a sweep (summary log: memory does not grow with duration)."""
     gait = get_gait(config.gait)
-    loop = LoopConfig(n_phases=gait.n_phases, divisions=4, duration=float(config.duration), log="summary",
-                      save_fn=phase_speed_error)
+    loop = LoopConfig(n_phases=gait.n_phases, divisions=4, duration=float(config.duration), seed=config.start,
+                      log="summary", save_fn=phase_speed_error)
     return resolve_config(loop, standing_start(gait, config.speed))
 
 

@@ -155,7 +155,7 @@ def summarize(out: str, results: dict | None = None) -> dict:
     if _varies(results, "push.impulse") and _varies(results, "push.direction"):
         summary["impulse_95"] = {name: impulse_95(results, angle)._asdict() for name, angle in CARDINAL.items()}
     summary["config"] = {"gait": config.gait, "speed": config.speed, "duration": config.duration,
-                         "samples": config.samples, "seed": config.seed}
+                         "samples": config.samples, "seed": config.seed, "start": config.start}
     return summary
 
 
@@ -173,7 +173,8 @@ def write_report(out: str) -> str:
     c = s["config"]
     lines = [f"# Sweep: {c['gait']} at {c['speed']} m/s, {c['duration']} s rollouts", "",
              f"jaxmpc {meta['jaxmpc_version']} (commit {meta['commit']}), jax {meta['jax_version']}; "
-             f"created {meta['created']}; seed {c['seed']}; configuration: [sweep.toml](sweep.toml).", "",
+             f"created {meta['created']}; seed {c['seed']}; solves start from `{c['start']}`; configuration: "
+             "[sweep.toml](sweep.toml).", "",
              f"**Survival: {sv['survived']} of {sv['n']} = {sv['rate']:.1%}** "
              f"(Wilson 95 % interval {sv['low']:.1%}–{sv['high']:.1%}).", "",
              f"Pushed: {s['pushed']}; recovered (|speed error| back under the threshold for good): "

@@ -49,12 +49,18 @@ def _rebuild(d):
     return rebuild(d)
 
 
-@pytest.mark.parametrize("method", ["interior_point", "sqp"])
-@pytest.mark.parametrize("ref", REFERENCES)
+# The unrolled mode (a fixed-length scan of its own iteration: every line-search candidate at once, the Newton
+# matrix chosen without comparing directions) must reach the same optimum as the loop it stands in for; on the
+# trot and the bound, which share one compiled program (the gallop's would add ~17 s for the same code).
+METHODS = {"interior_point": {}, "sqp": {"method": "sqp"}, "unrolled": {"unrolled": True}}
+REFERENCE_CASES = [(ref, m) for ref in REFERENCES for m in METHODS if not (m == "unrolled" and "gallop" in ref)]
+
+
+@pytest.mark.parametrize("ref, method", REFERENCE_CASES)
 def test_reference_optimum(ref, method, reference):
     d = reference(ref)
     p = _rebuild(d)
-    sol = jaxmpc.solve_problem(p, jaxmpc.SolverOptions(method=method))
+    sol = jaxmpc.solve_problem(p, jaxmpc.SolverOptions(**METHODS[method]))
     assert int(sol.status) == jaxmpc.Status.SUCCESS, jaxmpc.Status(int(sol.status)).message
     np.testing.assert_allclose(float(sol.objective), float(d["sol_obj"]), rtol=REF_OBJ_RTOL)
     np.testing.assert_allclose(np.asarray(sol.U), d["sol_U"], atol=REF_U_ATOL)

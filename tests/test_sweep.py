@@ -27,7 +27,8 @@ from jaxmpc import _sweep
 from jaxmpc._sweep_analysis import impulse_95, survival, wilson
 from jaxmpc._sweep_config import (Dist, Mismatch, PushSpec, SweepConfig, load_sweep_config, sweep_config_from_dict,
                                   sweep_config_to_toml)
-from jaxmpc._sweep_draws import draw, draw_disturbances
+from jaxmpc._scenario import LoopConfig
+from jaxmpc._sweep_draws import draw, draw_disturbances, loop_config
 from jaxmpc._sweep_report import write_report
 
 BATCH_RTOL = 1e-9
@@ -70,6 +71,15 @@ def test_toml_round_trip_and_dataclass_agree(tmp_path):
     path.write_text(text)
     assert load_sweep_config(path) == SMALL
     assert hash(SMALL) == hash(load_sweep_config(path))
+    case_d = dataclasses.replace(SMALL, start="D")
+    assert 'start = "D"' in sweep_config_to_toml(case_d)
+    assert sweep_config_from_dict(tomllib.loads(sweep_config_to_toml(case_d))) == case_d
+
+
+@pytest.mark.parametrize("start", ["D", "cycle"])
+def test_start_is_the_loops_seed(start):
+    assert loop_config(dataclasses.replace(SMALL, start=start)).seed == start
+    assert SweepConfig().start == LoopConfig().seed
 
 
 @pytest.mark.parametrize("text, message", [
@@ -86,6 +96,7 @@ def test_toml_round_trip_and_dataclass_agree(tmp_path):
     ("[mismatch]\nmass = { log_uniform = [0, 2] }", "mismatch.mass: log_uniform needs 0 < low"),
     ("[noise]\nroll = { uniform = [-2, 2] }", "noise.roll must stay in [-1.0, 1.0]"),
     ("[push]\nangular = [1, 2]", "push.angular must be a list of three"),
+    ("[sweep]\nstart = 'E'", "sweep.start must be one of"),
 ])
 def test_bad_configs_name_the_key(text, message):
     with pytest.raises(ValueError) as err:
@@ -281,6 +292,7 @@ def test_report_and_summary(chunked):
     with open(path) as fh:
         text = fh.read()
     assert "Survival:" in text and "Recovery region" in text and "| forward |" in text
+    assert f"solves start from `{SMALL.start}`" in text
     for name in ("region.png", "survival_vs_impulse.png", "histograms.png"):
         assert os.path.getsize(os.path.join(out, "figures", name)) > 1000
     import json
