@@ -38,14 +38,14 @@ from jax.custom_batching import custom_vmap
 from jaxmpc import _linalg
 from jaxmpc._batching import broadcast_unbatched
 from jaxmpc._condensed import Derivatives, derivatives
-from jaxmpc._layout import Layout, force_scale, masks, slot_maps
+from jaxmpc._layout import Layout, by_row_kind, force_scale, masks, slot_maps
 from jaxmpc._problem import Problem
 from jaxmpc._rollout import constraints, cost_and_constraints
 from jaxmpc._solver_types import SolverOptions, Status
+from jaxmpc._stopping import Measures, measures
 
-__all__ = ["Direction", "Measures", "NewtonMatrices", "State", "advance", "barrier", "by_row_kind", "first_acceptable",
-           "initial_state", "iteration", "measures", "newton_matrices", "padding_diagonal", "predictor_corrector",
-           "proximal_weights", "row_units", "run", "step"]
+__all__ = ["Direction", "NewtonMatrices", "State", "advance", "barrier", "first_acceptable", "initial_state", "iteration",
+           "newton_matrices", "padding_diagonal", "predictor_corrector", "proximal_weights", "run", "step"]
 
 
 class Direction(NamedTuple):
@@ -237,15 +237,6 @@ _ENDGAME_COMPLEMENTARITY = 10.0
 _BLEND_MIN_STEP = 0.01
 # Below this primal infeasibility (scaled units) steps must decrease the barrier objective.
 _THETA_MIN = 1e-4
-# No row's s_i λ_i above this multiple of the complementarity tolerance (IPOPT tests the largest): with the
-# average alone a row just outside the active set kept λ ~ 1e-2, which a check with multipliers on active rows
-# only (benchmarks/kkt.py, every solver's) reads as a stationarity of a few 1e-6 (tests/test_stopping.py).
-_ROW_COMPLEMENTARITY = 10.0
-# Stationarity is relative to the larger of ‖∇f‖∞ at the iterate and ‖∇f‖∞ at the start
-# over this: IPOPT's gradient-based objective scaling (nlp_scaling_max_gradient = 100)
-# applies the latter.  With no active constraint ∇f → 0, and the first alone would make
-# the test absolute (‖∇L‖∞ ≤ 1e-6 on costs of ~1e3 with start gradients ~1e5).
-_GRADIENT_SCALE = 100.0
 
 
 def _max_step(v, dv):
@@ -297,16 +288,6 @@ def first_acceptable(acceptable, alphas, usable=True):
     return lax.cond(usable & ~acceptable(alphas[0]), search, lambda _: jnp.zeros((), jnp.int32), None)
 
 
-def by_row_kind(friction, reach, slots: int, dtype):
-    """(5·slots,) ``friction`` on the 4·slots friction rows (24), then ``reach`` on the slots reach rows (23)."""
-    return jnp.concatenate([jnp.full(4 * slots, friction, dtype), jnp.full(slots, reach, dtype)])
-
-
-def row_units(fs, slots: int):
-    """(5·slots,) factor from the scaled constraint rows to SI units: friction rows are in units of f_s."""
-    return by_row_kind(fs, 1.0, slots, fs.dtype)
-
-
 def _exact_is_good(exact_ok, d_exact: Direction, k_exact):
     """The exact direction is taken without trying Gauss–Newton: it factorised, its fraction-to-the-
     boundary step is not cut short and the line search kept most of it."""
@@ -319,50 +300,6 @@ def _choose(exact_ok, good, d_exact: Direction, k_exact, d_gn: Direction, k_gn):
     exact = good | (exact_ok & (d_exact.primal_step * _BACKTRACK ** k_exact >= d_gn.primal_step * _BACKTRACK ** k_gn))
     pick = lambda a, b: jnp.where(exact, a, b)  # noqa: E731
     return jax.tree_util.tree_map(pick, d_exact, d_gn), pick(k_exact, k_gn), exact
-
-
-class Measures(NamedTuple):
-    """The stopping tests at an iterate (SolverOptions' three tolerances)."""
-
-    stationarity: jnp.ndarray  # () scaled ‖∇_z L‖∞
-    violation: jnp.ndarray  # () max violation, SI units
-    complementarity: jnp.ndarray  # () average complementarity
-    converged: jnp.ndarray  # () bool: all three within tolerance, no row's s λ over _ROW_COMPLEMENTARITY × tolerance
-    start_gradient: jnp.ndarray  # () ‖∇f‖∞ at the start / _GRADIENT_SCALE
-    rows: jnp.ndarray  # () number of real constraint rows (at least 1)
-    scale: jnp.ndarray  # () the stationarity's scale
-    grad_f: jnp.ndarray  # (n,) ∇f = ∇_z L − J_gᵀ λ
-
-
-def measures(der: Derivatives, products, lam, state: State, problem: Problem, lay: Layout,
-             options: SolverOptions) -> Measures:
-    """Stationarity, violation and complementarity (the average of ``products``, per row ``s λ``) at ``der``'s point."""
-    _, con_mask = masks(lay)
-    z = state.z
-    m = jnp.maximum(jnp.sum(con_mask), 1)
-    grad_f = der.grad_l - der.jac_g.T @ lam
-    fs = force_scale(problem)
-    S = lay.slot_stage.shape[0]
-    viol_rows = jnp.where(con_mask, jnp.maximum(der.g, 0.0) * row_units(fs, S), 0.0)
-    # The three maxima in one reduction (rows padded with zeros: all three are of non-negative entries).
-    width = max(z.shape[0], viol_rows.shape[0])
-    pad = lambda v: jnp.pad(v, (0, width - v.shape[0]))  # noqa: E731
-    grad_f_max, grad_l_max, viol = jnp.max(jnp.stack([pad(jnp.abs(grad_f)), pad(jnp.abs(der.grad_l)), pad(viol_rows)]),
-                                           axis=-1)
-    start_gradient = jnp.where(state.k == 0, grad_f_max / _GRADIENT_SCALE, state.start_gradient)
-    scale = jnp.maximum(jnp.maximum(1.0, grad_f_max), start_gradient)
-    if jnp.finfo(z.dtype).nmant < 52:
-        # In low precision ∇L carries the round-off of the terms it sums: the
-        # condensed cost gradient (of the size of the cost per unit of z) and
-        # J_gᵀλ, which cancel at a solution.  Scale by them, not by their sum.
-        scale = jnp.maximum(scale, jnp.maximum(jnp.abs(der.f), jnp.max(jnp.abs(der.jac_g.T @ lam))))
-    stat = grad_l_max / scale
-    real = jnp.where(con_mask, products, 0.0)
-    mu = jnp.sum(real) / m
-    tol_v, tol_s, tol_c = options.tolerances(z.dtype)
-    converged = (viol <= tol_v) & (stat <= tol_s) & (mu <= tol_c) & (jnp.max(real) <= _ROW_COMPLEMENTARITY * tol_c)
-    return Measures(stationarity=stat, violation=viol, complementarity=mu, converged=converged,
-                    start_gradient=start_gradient, rows=m, scale=scale, grad_f=grad_f)
 
 
 def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, max_iter: int, prox,

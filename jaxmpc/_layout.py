@@ -21,7 +21,8 @@ from jax import lax
 from jaxmpc._problem import Problem
 from jaxmpc._solver_types import Guess
 
-__all__ = ["Layout", "encode", "force_scale", "layout", "masks", "required_sizes", "slot_maps", "stance_starts"]
+__all__ = ["Layout", "by_row_kind", "encode", "force_scale", "layout", "masks", "required_sizes", "row_units",
+           "slot_maps", "stance_starts"]
 
 
 class Layout(NamedTuple):
@@ -136,3 +137,13 @@ def encode(guess: Guess, problem: Problem, lay: Layout):
     xy = guess.X[lay.hold_stage, :2] + u[lay.hold_stage, lay.hold_foot, 0, :2]
     return jnp.concatenate([jnp.where(lay.slot_valid[:, None], f, 0.0).reshape(-1),
                             jnp.where(lay.hold_valid[:, None], xy, 0.0).reshape(-1)])
+
+
+def by_row_kind(friction, reach, slots: int, dtype):
+    """(5·slots,) ``friction`` on the 4·slots friction rows (24), then ``reach`` on the slots reach rows (23)."""
+    return jnp.concatenate([jnp.full(4 * slots, friction, dtype), jnp.full(slots, reach, dtype)])
+
+
+def row_units(fs, slots: int):
+    """(5·slots,) factor from the scaled constraint rows to SI units: friction rows are in units of f_s."""
+    return by_row_kind(fs, 1.0, slots, fs.dtype)

@@ -41,12 +41,12 @@ from jaxmpc._condensed import Derivatives, derivatives
 # (one filter, one set of numbers).
 from jaxmpc._interior_point import (_ARMIJO, _BACKTRACK, _FILTER_MARGIN, _GN_DAMPING, _LINE_SEARCH_STEPS,
                                     _REGULARISATION, _ROUND_OFF, _THETA_MIN, State, advance, barrier, first_acceptable,
-                                    initial_state, measures, padding_diagonal, predictor_corrector, proximal_weights,
-                                    row_units)
-from jaxmpc._layout import Layout, force_scale, masks
+                                    initial_state, padding_diagonal, predictor_corrector, proximal_weights)
+from jaxmpc._layout import Layout, force_scale, masks, row_units
 from jaxmpc._problem import Problem
 from jaxmpc._rollout import cost_and_constraints
 from jaxmpc._solver_types import SolverOptions
+from jaxmpc._stopping import measures
 
 __all__ = ["QuadraticProgram", "run_sqp", "solve_qp"]
 

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 import jaxmpc
-from jaxmpc import _interior_point
+from jaxmpc import _stopping
 
 from helpers import solve_traced_afresh
 
@@ -46,7 +46,7 @@ def test_a_converged_solve_passes_the_external_kkt_check(monkeypatch):
     assert check.converged, (check.violation, check.stationarity)
     # With the average complementarity alone the same solve stops one iteration earlier, reports
     # SUCCESS, and fails the external check.
-    monkeypatch.setattr(_interior_point, "_ROW_COMPLEMENTARITY", float("inf"))
+    monkeypatch.setattr(_stopping, "_ROW_COMPLEMENTARITY", float("inf"))
     early = solve_traced_afresh(p)
     assert int(early.status) == jaxmpc.Status.SUCCESS
     assert int(early.iterations) < int(sol.iterations)
