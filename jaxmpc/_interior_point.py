@@ -44,8 +44,8 @@ from jaxmpc._rollout import constraints, cost_and_constraints
 from jaxmpc._solver_types import SolverOptions, Status
 from jaxmpc._stopping import Measures, measures
 
-__all__ = ["Direction", "NewtonMatrices", "State", "advance", "barrier", "first_acceptable", "initial_state", "iteration",
-           "newton_matrices", "padding_diagonal", "predictor_corrector", "proximal_weights", "run", "step"]
+__all__ = ["Direction", "NewtonMatrices", "State", "advance", "barrier", "first_acceptable", "initial_state",
+           "iteration", "newton_matrices", "padding_diagonal", "predictor_corrector", "proximal_weights", "run", "step"]
 
 
 class Direction(NamedTuple):
