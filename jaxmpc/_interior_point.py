@@ -267,18 +267,24 @@ def predictor_corrector(newton, s, lam, con_mask, rows, mu, mu_floor, step_fract
     return Direction(dz=dz, ds=ds, dl=dl, primal_step=ap, dual_step=ad, mu_target=mu_t)
 
 
-def first_acceptable(acceptable, alphas, usable=True):
+def first_acceptable(acceptable, alphas, usable=True, branched=True):
     """Index of the first of the step lengths ``alphas`` that ``acceptable`` takes (the last one if none is).
 
     Tried one at a time (a while loop: one problem at a time it stops at the
     first acceptable one), the first one outside the loop; ``usable=False``
-    takes the first.
+    takes the first.  ``branched=False`` (for batches in lock step): no
+    ``lax.cond`` around the loop, which vmap would turn into a loop run for
+    every member; the loop starts from the first candidate's verdict, so a
+    batch in which every member takes its first candidate makes no trip.
     """
     def untried(c):
         return usable & ~c[1] & (c[0] < alphas.shape[0] - 1)
 
     def next_candidate(c):
         return c[0] + 1, acceptable(alphas[c[0] + 1])
+
+    if not branched:
+        return lax.while_loop(untried, next_candidate, (jnp.zeros((), jnp.int32), acceptable(alphas[0])))[0]
 
     def search(_):
         return lax.while_loop(untried, next_candidate, (jnp.zeros((), jnp.int32), jnp.asarray(False)))[0]
@@ -309,8 +315,9 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
     ``branch_free``: the same iterate computed with the same work whatever the
     data (for batches in lock step, :mod:`jaxmpc._compaction`): the exact, the
     end-game blend and the Gauss–Newton matrices factorised in one LAPACK call,
-    their three directions as one stack, every line-search candidate of two
-    (exact, fallback) evaluated together, and the choices made by selection.
+    their three directions as one stack, the two line searches (exact,
+    fallback) without branches (a candidate is tried for every member while
+    one member refuses), and the choices made by selection.
     Otherwise real branches skip what is not needed (one problem at a time).
     """
     z, s, lam = state.z, state.s, state.lam
@@ -385,12 +392,19 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
         three = jax.vmap(lambda f: direction(f, _linalg.stacked_solve))(trio)
         late = ~exact_ok & near_end & ok[1] & (three.primal_step[1] >= _BLEND_MIN_STEP)  # as branched, below
         dirs = jax.tree_util.tree_map(lambda a: jnp.stack([a[0], jnp.where(late, a[1], a[2])]), three)
-        ks = jax.vmap(ladder)(dirs)
         at = lambda t, i: jax.tree_util.tree_map(lambda a: a[i], t)  # noqa: E731
+        # The line searches as the branched version's, without its branches: each direction's first
+        # candidate for every member, the later ones while some member refuses (nearly always none);
+        # a direction the branched iteration would not search (exact not factorised or good, the
+        # iterate final) makes no trip.  Evaluating every candidate at once instead (the unrolled mode's
+        # ladder) made the lock step slower than one problem at a time (benchmarks/batched.py).
+        last = meas.converged | (state.k >= max_iter)
+        d_exact, d_fallback = at(dirs, 0), at(dirs, 1)
+        k_exact = first_acceptable(*acceptance(d_exact), usable=exact_ok & ~last, branched=False)
+        good = _exact_is_good(exact_ok, d_exact, k_exact)
+        k_fallback = first_acceptable(*acceptance(d_fallback), usable=~good & ~last, branched=False)
         # The selections of the branched version below, as arithmetic.
-        d_exact, k_exact = at(dirs, 0), ks[0]
-        d, k_ls, exact = _choose(exact_ok, _exact_is_good(exact_ok, d_exact, k_exact), d_exact, k_exact,
-                                 at(dirs, 1), ks[1])
+        d, k_ls, exact = _choose(exact_ok, good, d_exact, k_exact, d_fallback, k_fallback)
     elif options.unrolled:  # reverse-differentiated: all candidates at once
         L, exact = _factor_differentiable(newton_matrices(der, s, lam, var_mask, prox), s.dtype, near_end)
         d = direction(L, _linalg.cho_solve)
