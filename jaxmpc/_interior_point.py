@@ -312,8 +312,8 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
          branch_free: bool = False) -> State:
     """One interior-point iteration; ``prox`` is :func:`proximal_weights` (constant, computed once by ``run``).
 
-    ``branch_free``: the same iterate computed with the same work whatever the
-    data (for batches in lock step, :mod:`jaxmpc._compaction`): the exact, the
+    ``branch_free``: the same iterate computed by the same operations for every
+    member (for batches in lock step, :mod:`jaxmpc._compaction`): the exact, the
     end-game blend and the Gauss–Newton matrices factorised in one LAPACK call,
     their three directions as one stack, the two line searches (exact,
     fallback) without branches (a candidate is tried for every member while
