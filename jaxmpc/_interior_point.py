@@ -237,6 +237,8 @@ _ENDGAME_COMPLEMENTARITY = 10.0
 _BLEND_MIN_STEP = 0.01
 # Below this primal infeasibility (scaled units) steps must decrease the barrier objective.
 _THETA_MIN = 1e-4
+# The lock step's member axis (branch-free iteration under vmap): decisions reduced over the batch.
+_MEMBERS = "jaxmpc_members"
 
 
 def _max_step(v, dv):
@@ -309,13 +311,14 @@ def _choose(exact_ok, good, d_exact: Direction, k_exact, d_gn: Direction, k_gn):
 
 
 def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, max_iter: int, prox,
-         branch_free: bool = False) -> State:
+         branch_free: bool = False, axis_name=None) -> State:
     """One interior-point iteration; ``prox`` is :func:`proximal_weights` (constant, computed once by ``run``).
 
     ``branch_free``: the same iterate computed by the same operations for every
-    member (for batches in lock step, :mod:`jaxmpc._compaction`): the exact, the
-    end-game blend and the Gauss–Newton matrices factorised in one LAPACK call,
-    their three directions as one stack, the two line searches (exact,
+    member (for batches in lock step, :mod:`jaxmpc._compaction`): the exact and
+    the Gauss–Newton matrices factorised in one LAPACK call and their two
+    directions as one stack, the end-game blend's only when some member of
+    the batch can take it (``axis_name``), the two line searches (exact,
     fallback) without branches (a candidate is tried for every member while
     one member refuses), and the choices made by selection.
     Otherwise real branches skip what is not needed (one problem at a time).
@@ -384,15 +387,30 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
 
     if branch_free and not options.unrolled:
         mats = newton_matrices(der, s, lam, var_mask, prox)
-        # One LAPACK call for the three matrices, and solves that depend on it and on each other:
-        # the one-batched-call-in-flight rule under which LAPACK does not deadlock (jaxmpc._linalg).
-        trio = _linalg.stacked_factor(jnp.stack([mats.exact(), mats.blend(_ENDGAME_THETA), mats.gauss_newton()]))
-        ok = _linalg.factorised(trio)
-        exact_ok = ok[0]
-        three = jax.vmap(lambda f: direction(f, _linalg.stacked_solve))(trio)
-        late = ~exact_ok & near_end & ok[1] & (three.primal_step[1] >= _BLEND_MIN_STEP)  # as branched, below
-        dirs = jax.tree_util.tree_map(lambda a: jnp.stack([a[0], jnp.where(late, a[1], a[2])]), three)
         at = lambda t, i: jax.tree_util.tree_map(lambda a: a[i], t)  # noqa: E731
+        # One LAPACK call for the exact and Gauss–Newton matrices, and solves that depend on it and on each
+        # other: the one-batched-call-in-flight rule under which LAPACK does not deadlock (jaxmpc._linalg).
+        pair = _linalg.stacked_factor(jnp.stack([mats.exact(), mats.gauss_newton()]))
+        exact_ok = _linalg.factorised(pair)[0]
+        two = jax.vmap(lambda f: direction(f, _linalg.stacked_solve))(pair)
+        # The end-game blend only where a member can take it (∇²L indefinite in the end game, as branched
+        # below).  Reduced over the batch (``axis_name``, the lock step's member axis), the test is one
+        # real branch for the batch: in most lock-step iterations no member is there, and the blend's
+        # factorisation and direction are not computed.  The barrier orders its factorisation after the
+        # pair's solves (one batched LAPACK call in flight).
+        wants = ~exact_ok & near_end
+        if axis_name is not None:
+            wants = lax.psum(wants.astype(jnp.int32), axis_name) > 0
+        wants, two = lax.optimization_barrier((wants, two))
+
+        def blend(_):
+            f_b = _linalg.stacked_factor(mats.blend(_ENDGAME_THETA)[None])
+            return _linalg.factorised(f_b)[0], at(jax.vmap(lambda f: direction(f, _linalg.stacked_solve))(f_b), 0)
+
+        blend_ok, d_blend = lax.cond(wants, blend, lambda _: (jnp.asarray(False), at(two, 1)), None)
+        late = ~exact_ok & near_end & blend_ok & (d_blend.primal_step >= _BLEND_MIN_STEP)  # as branched, below
+        dirs = jax.tree_util.tree_map(lambda e, b_, g: jnp.stack([e, jnp.where(late, b_, g)]), at(two, 0), d_blend,
+                                      at(two, 1))
         # The line searches as the branched version's, without its branches: each direction's first
         # candidate for every member, the later ones while some member refuses (nearly always none);
         # a direction the branched iteration would not search (exact not factorised or good, the
@@ -545,7 +563,8 @@ def iteration(options: SolverOptions, max_iter: int):
     @one.def_vmap
     def _batched(axis_size, in_batched, *args):
         args = broadcast_unbatched(axis_size, args, tuple(in_batched))  # unbatched fields: shared by every member
-        out = jax.vmap(lambda st, p, ll, x: step(st, p, ll, options, max_iter, x, branch_free=True))(*args)
+        out = jax.vmap(lambda st, p, ll, x: step(st, p, ll, options, max_iter, x, branch_free=True,
+                                                 axis_name=_MEMBERS), axis_name=_MEMBERS)(*args)
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
     return one

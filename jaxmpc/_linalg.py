@@ -18,7 +18,8 @@ at a time does not hang (a single Cholesky per iteration ran on the same
 jax).  So :func:`stacked_factor` and :func:`stacked_solve` keep LAPACK under
 vmap for a caller that stacks what it factorises into one call and whose
 solves depend on that call and on each other (the branch-free iteration: its
-three matrices are one ``(3, n, n)`` stack).
+exact and Gauss–Newton matrices are one ``(2, n, n)`` stack, the end-game
+blend's a later call ordered after their solves).
 
 Two CPU kernel choices sit here too (``benchmarks/kernels.py``):
 :func:`transposed_product` for ``aᵀ b`` and :func:`lapack_cholesky`, LAPACK

@@ -143,15 +143,16 @@ def _primitives(jaxpr, out):
 
 
 def test_vmapped_solve_takes_the_branch_free_iteration():
-    """Under vmap the loop body is the branch-free iteration: its three Newton matrices in one stacked
-    LAPACK Cholesky per member (the branched one, vmapped, factorises with the blocked Cholesky)."""
+    """Under vmap the loop body is the branch-free iteration: its exact and Gauss–Newton matrices in one
+    stacked LAPACK Cholesky per member, the end-game blend in a conditional one (the branched one, vmapped,
+    factorises with the blocked Cholesky)."""
     p = jaxmpc.scenario_problem("trot", 1.0, seed=3)
     n = 3 * T8.max_slots + 2 * T8.max_footholds
     batch = stack([p, p])
     single = _primitives(jax.make_jaxpr(lambda q: jaxmpc.solve(q, T8))(p).jaxpr, [])
     batched = _primitives(jax.make_jaxpr(jax.vmap(lambda q: jaxmpc.solve(q, T8)))(batch).jaxpr, [])
-    assert ("cholesky", [(2, 3, n, n)]) in batched
-    assert not any(name == "cholesky" and shape[0][-3:] == (3, n, n) for name, shape in single)
+    assert ("cholesky", [(2, 2, n, n)]) in batched and ("cholesky", [(2, 1, n, n)]) in batched
+    assert not any(name == "cholesky" and len(shape[0]) > 2 for name, shape in single)
     assert ("cholesky", [(n, n)]) in single
 
 
