@@ -113,11 +113,19 @@ def repeated_steps(options, branch_free: bool, repeats: int):
 
     from jaxmpc import _interior_point
 
+    # The branch-free iteration as the solver runs it: the loop body (``iteration``), whose batching rule
+    # runs ``step(..., branch_free=True)`` with the lock step's member axis; the branched one as ``step``.
+    if branch_free:
+        body_step = _interior_point.iteration(options, options.max_iterations)
+    else:
+        def body_step(s, p, ll, xx):
+            return _interior_point.step(s, p, ll, options, options.max_iterations, xx)
+
     def one(args):
         state, p, ll, xx = args
 
         def body(s, _):
-            s = _interior_point.step(s, p, ll, options, options.max_iterations, xx, branch_free=branch_free)
+            s = body_step(s, p, ll, xx)
             return s._replace(k=jnp.zeros((), jnp.int32), done=jnp.asarray(False)), None
 
         return lax.scan(body, state, None, length=repeats)[0].z
@@ -152,7 +160,9 @@ def worker_step(gait: str, mode: str, width: int) -> dict:
     # XLA's operation count of one bare iteration (no loop around it: a loop body is counted
     # once whatever its trip count), one member or the batch in lock step, per member.
     def bare(state, p, ll, xx):
-        return _interior_point.step(state, p, ll, options, options.max_iterations, xx, branch_free=branch_free)
+        if branch_free:
+            return _interior_point.iteration(options, options.max_iterations)(state, p, ll, xx)
+        return _interior_point.step(state, p, ll, options, options.max_iterations, xx)
 
     def first(tree):
         return jax.tree_util.tree_map(lambda a: a[0], tree)
