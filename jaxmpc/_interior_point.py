@@ -398,7 +398,8 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
         # real branch for the batch: in most lock-step iterations no member is there, and the blend's
         # factorisation and direction are not computed.  The barrier orders its factorisation after the
         # pair's solves (one batched LAPACK call in flight).
-        wants = ~exact_ok & near_end
+        last = meas.converged | (state.k >= max_iter)
+        wants = ~exact_ok & near_end & ~last & ~state.done  # a stopped member's step is discarded
         if axis_name is not None:
             wants = lax.psum(wants.astype(jnp.int32), axis_name) > 0
         wants, two = lax.optimization_barrier((wants, two))
@@ -416,7 +417,6 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
         # a direction the branched iteration would not search (exact not factorised or good, the
         # iterate final) makes no trip.  Evaluating every candidate at once instead (the unrolled mode's
         # ladder) made the lock step slower than one problem at a time (benchmarks/batched.py).
-        last = meas.converged | (state.k >= max_iter)
         d_exact, d_fallback = at(dirs, 0), at(dirs, 1)
         k_exact = first_acceptable(*acceptance(d_exact), usable=exact_ok & ~last, branched=False)
         good = _exact_is_good(exact_ok, d_exact, k_exact)
