@@ -388,11 +388,15 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
     if branch_free and not options.unrolled:
         mats = newton_matrices(der, s, lam, var_mask, prox)
         at = lambda t, i: jax.tree_util.tree_map(lambda a: a[i], t)  # noqa: E731
+
+        def directions(stack):
+            return jax.vmap(lambda f: direction(f, _linalg.stacked_solve))(stack)
+
         # One LAPACK call for the exact and Gauss–Newton matrices, and solves that depend on it and on each
         # other: the one-batched-call-in-flight rule under which LAPACK does not deadlock (jaxmpc._linalg).
         pair = _linalg.stacked_factor(jnp.stack([mats.exact(), mats.gauss_newton()]))
         exact_ok = _linalg.factorised(pair)[0]
-        two = jax.vmap(lambda f: direction(f, _linalg.stacked_solve))(pair)
+        two = directions(pair)
         # The end-game blend only where a member can take it (∇²L indefinite in the end game, as branched
         # below).  Reduced over the batch (``axis_name``, the lock step's member axis), the test is one
         # real branch for the batch: in most lock-step iterations no member is there, and the blend's
@@ -406,18 +410,17 @@ def step(state: State, problem: Problem, lay: Layout, options: SolverOptions, ma
 
         def blend(_):
             f_b = _linalg.stacked_factor(mats.blend(_ENDGAME_THETA)[None])
-            return _linalg.factorised(f_b)[0], at(jax.vmap(lambda f: direction(f, _linalg.stacked_solve))(f_b), 0)
+            return _linalg.factorised(f_b)[0], at(directions(f_b), 0)
 
         blend_ok, d_blend = lax.cond(wants, blend, lambda _: (jnp.asarray(False), at(two, 1)), None)
         late = ~exact_ok & near_end & blend_ok & (d_blend.primal_step >= _BLEND_MIN_STEP)  # as branched, below
-        dirs = jax.tree_util.tree_map(lambda e, b_, g: jnp.stack([e, jnp.where(late, b_, g)]), at(two, 0), d_blend,
-                                      at(two, 1))
         # The line searches as the branched version's, without its branches: each direction's first
         # candidate for every member, the later ones while some member refuses (nearly always none);
         # a direction the branched iteration would not search (exact not factorised or good, the
         # iterate final) makes no trip.  Evaluating every candidate at once instead (the unrolled mode's
         # ladder) made the lock step slower than one problem at a time (benchmarks/batched.py).
-        d_exact, d_fallback = at(dirs, 0), at(dirs, 1)
+        d_exact = at(two, 0)
+        d_fallback = jax.tree_util.tree_map(lambda b_, g: jnp.where(late, b_, g), d_blend, at(two, 1))
         k_exact = first_acceptable(*acceptance(d_exact), usable=exact_ok & ~last, branched=False)
         good = _exact_is_good(exact_ok, d_exact, k_exact)
         k_fallback = first_acceptable(*acceptance(d_fallback), usable=~good & ~last, branched=False)
