@@ -53,7 +53,7 @@ __all__ = ["OPTIMIZERS", "STARTS", "TuneConfig", "load_tune_config", "tune_confi
 OPTIMIZERS = ("adam", "sgd", "adamw")
 #: Named start weights (anything else is a weights file path).
 STARTS = ("table1", "ones")
-_SET_KEYS = ("duration", "samples", "seed", "push", "mismatch", "noise")
+_SET_KEYS = ("duration", "samples", "seed", "start", "push", "mismatch", "noise")
 
 
 def _default_train() -> SweepConfig:
@@ -208,7 +208,7 @@ def _set_from_dict(name: str, table: Any, tune: dict, base_dir: str | None) -> S
     bad = sorted(set(table) - set(_SET_KEYS))
     if bad:
         raise ValueError(f"unknown key {name}.{bad[0]}; allowed in [{name}]: {', '.join(_SET_KEYS)}")
-    sweep = {k: table[k] for k in ("duration", "samples", "seed") if k in table}
+    sweep = {k: table[k] for k in ("duration", "samples", "seed", "start") if k in table}
     sweep.update({k: tune[k] for k in ("gait", "speed", "yaw_rate") if k in tune})
     if "samples" in sweep and isinstance(sweep["samples"], int) and not isinstance(sweep["samples"], bool):
         sweep["chunk"] = max(1, min(sweep["samples"], 65536))
@@ -270,7 +270,8 @@ def tune_config_to_toml(c: TuneConfig) -> str:
     lines += [f"{f.name} = {float(getattr(c.loss, f.name))!r}" for f in dataclasses.fields(LossSpec)]
     for name in ("train", "validation"):
         s = getattr(c, name)
-        lines += ["", f"[{name}]", f"duration = {float(s.duration)!r}", f"samples = {s.samples}", f"seed = {s.seed}"]
+        lines += ["", f"[{name}]", f"duration = {float(s.duration)!r}", f"samples = {s.samples}", f"seed = {s.seed}",
+                  f"start = {q(s.start)}"]
         text = sweep_config_to_toml(s)
         for section in ("push", "mismatch", "noise"):
             block = text.split(f"[{section}]\n", 1)[1].split("\n\n", 1)[0].strip()

@@ -186,6 +186,15 @@ def test_toml_round_trip():
     assert hash(tune_config_from_dict(tomllib.loads(text))) == hash(SMALL)
 
 
+def test_a_set_chooses_where_its_solves_start():
+    config = dataclasses.replace(SMALL, validation=dataclasses.replace(SMALL.validation, start="D"))
+    text = tune_config_to_toml(config)
+    assert 'start = "D"' in text
+    assert tune_config_from_dict(tomllib.loads(text)) == config
+    assert _tuning.tuning_set(config, "validation").config.seed == "D"
+    assert _tuning.tuning_set(config, "train").config.seed == SweepConfig().start == "cycle"
+
+
 @pytest.mark.parametrize("text, message", [
     ("[tune]\nstepz = 3", "unknown key tune.stepz"),
     ("[tune]\nlearning_rate = -0.1", "tune.learning_rate must be in"),
@@ -195,6 +204,7 @@ def test_toml_round_trip():
     ("[tune]\ngait = 'canter'", "tune.gait must be one of"),
     ("[train]\nsamples = 0", "train.samples must be an integer in [1"),
     ("[validation]\nsamplez = 3", "unknown key validation.samplez"),
+    ("[validation]\nstart = 'E'", "validation.start must be one of"),
     ("[train.push]\nimpulse = { uniform = [10, 5] }", "train.push.impulse: uniform needs low ≤ high"),
     ("[train.push]\nforce = 3", "unknown key train.push.force"),
     ("[loss]\nroll = -1", "loss.roll must be ≥ 0"),
