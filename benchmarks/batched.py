@@ -105,21 +105,31 @@ def step_inputs(gait: str, n: int, seed0: int):
     return (st, P, lay, prox), options
 
 
+def iteration_body(options, branch_free: bool):
+    """One iteration as ``(state, problem, layout, proximal weights) → state``.
+
+    The branch-free iteration as the solver runs it: the loop body (``iteration``), whose batching rule
+    runs ``step(..., branch_free=True)`` with the lock step's member axis (so it is branch-free only
+    under vmap); the branched one as ``step``.
+    """
+    from jaxmpc import _interior_point
+
+    if branch_free:
+        return _interior_point.iteration(options, options.max_iterations)
+
+    def branched(s, p, ll, xx):
+        return _interior_point.step(s, p, ll, options, options.max_iterations, xx)
+
+    return branched
+
+
 def repeated_steps(options, branch_free: bool, repeats: int):
     """One member's iteration ``repeats`` times in a row (iteration count and ``done`` reset, so every one
     runs in full): a function of ``(state, problem, layout, proximal weights)`` returning ``z``."""
     import jax.numpy as jnp
     from jax import lax
 
-    from jaxmpc import _interior_point
-
-    # The branch-free iteration as the solver runs it: the loop body (``iteration``), whose batching rule
-    # runs ``step(..., branch_free=True)`` with the lock step's member axis; the branched one as ``step``.
-    if branch_free:
-        body_step = _interior_point.iteration(options, options.max_iterations)
-    else:
-        def body_step(s, p, ll, xx):
-            return _interior_point.step(s, p, ll, options, options.max_iterations, xx)
+    body_step = iteration_body(options, branch_free)
 
     def one(args):
         state, p, ll, xx = args
@@ -141,7 +151,6 @@ def worker_step(gait: str, mode: str, width: int) -> dict:
 
     jax.config.update("jax_enable_x64", True)
     from benchmarks import _machine
-    from jaxmpc import _interior_point
 
     _machine.pin_to_one_core()
     (st, P, lay, prox), options = step_inputs(gait, STEP_BATCH, 1000)
@@ -159,10 +168,7 @@ def worker_step(gait: str, mode: str, width: int) -> dict:
 
     # XLA's operation count of one bare iteration (no loop around it: a loop body is counted
     # once whatever its trip count), one member or the batch in lock step, per member.
-    def bare(state, p, ll, xx):
-        if branch_free:
-            return _interior_point.iteration(options, options.max_iterations)(state, p, ll, xx)
-        return _interior_point.step(state, p, ll, options, options.max_iterations, xx)
+    bare = iteration_body(options, branch_free)
 
     def first(tree):
         return jax.tree_util.tree_map(lambda a: a[0], tree)

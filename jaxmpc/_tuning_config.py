@@ -53,7 +53,10 @@ __all__ = ["OPTIMIZERS", "STARTS", "TuneConfig", "load_tune_config", "tune_confi
 OPTIMIZERS = ("adam", "sgd", "adamw")
 #: Named start weights (anything else is a weights file path).
 STARTS = ("table1", "ones")
-_SET_KEYS = ("duration", "samples", "seed", "start", "push", "mismatch", "noise")
+# A set's own keys (its [sweep] keys) and the sweep's disturbance tables it takes as [<set>.<table>].
+_SET_SCALARS = ("duration", "samples", "seed", "start")
+_SET_TABLES = ("push", "mismatch", "noise")
+_SET_KEYS = _SET_SCALARS + _SET_TABLES
 
 
 def _default_train() -> SweepConfig:
@@ -208,17 +211,18 @@ def _set_from_dict(name: str, table: Any, tune: dict, base_dir: str | None) -> S
     bad = sorted(set(table) - set(_SET_KEYS))
     if bad:
         raise ValueError(f"unknown key {name}.{bad[0]}; allowed in [{name}]: {', '.join(_SET_KEYS)}")
-    sweep = {k: table[k] for k in ("duration", "samples", "seed", "start") if k in table}
+    sweep = {k: table[k] for k in _SET_SCALARS if k in table}
     sweep.update({k: tune[k] for k in ("gait", "speed", "yaw_rate") if k in tune})
     if "samples" in sweep and isinstance(sweep["samples"], int) and not isinstance(sweep["samples"], bool):
         sweep["chunk"] = max(1, min(sweep["samples"], 65536))
-    data = {"sweep": sweep, **{k: table[k] for k in ("push", "mismatch", "noise") if k in table}}
+    data = {"sweep": sweep, **{k: table[k] for k in _SET_TABLES if k in table}}
     try:
         return sweep_config_from_dict(data, base_dir=base_dir)
     except ValueError as err:
         # The sweep's messages name its own sections: name this set's instead.
-        msg = re.sub(r"\[(push|mismatch|noise)\]", rf"[{name}.\1]", str(err))
-        msg = re.sub(r"(?<![\w.\[])(push|mismatch|noise)\.", rf"{name}.\1.", msg)
+        tables = "|".join(_SET_TABLES)
+        msg = re.sub(rf"\[({tables})\]", rf"[{name}.\1]", str(err))
+        msg = re.sub(rf"(?<![\w.\[])({tables})\.", rf"{name}.\1.", msg)
         msg = re.sub(r"(?<![\w.\[])sweep\.", f"{name}.", msg).replace("[sweep]", f"[{name}]")
         raise ValueError(msg) from None
 
@@ -273,7 +277,7 @@ def tune_config_to_toml(c: TuneConfig) -> str:
         lines += ["", f"[{name}]", f"duration = {float(s.duration)!r}", f"samples = {s.samples}", f"seed = {s.seed}",
                   f"start = {q(s.start)}"]
         text = sweep_config_to_toml(s)
-        for section in ("push", "mismatch", "noise"):
+        for section in _SET_TABLES:
             block = text.split(f"[{section}]\n", 1)[1].split("\n\n", 1)[0].strip()
             lines += ["", f"[{name}.{section}]", block]
     return "\n".join(lines) + "\n"
