@@ -3,13 +3,26 @@
 float64 is switched on here, by the tests, never by the library on import.
 """
 
-import jax
+import os
+
+# The suite checks results, not speed, and most of its time is XLA compiling for
+# the CPU. Without LLVM's optimisation and XLA's new CPU fusion emitters the
+# programs compile in far less time and run slower, which the suite barely sees;
+# the arithmetic is the same IEEE float64 (round-off aside), and every tolerance
+# below holds with XLA's defaults too (``JAXMPC_TEST_XLA_DEFAULTS=1`` runs the
+# suite that way). Set before JAX starts its CPU client, and inherited by the
+# processes the tests start (command line, notebooks, sweeps). The benchmarks
+# keep XLA's defaults. The environment's own XLA_FLAGS come after, so they win.
+FAST_COMPILE_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+if os.environ.get("JAXMPC_TEST_XLA_DEFAULTS") != "1":
+    os.environ["XLA_FLAGS"] = f"{FAST_COMPILE_XLA_FLAGS} {os.environ.get('XLA_FLAGS', '')}".strip()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 import gc  # noqa: E402
-import os  # noqa: E402
 import pathlib  # noqa: E402
 
 import numpy as np  # noqa: E402

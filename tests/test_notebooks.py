@@ -2,14 +2,14 @@
 
 Each notebook runs in a fresh kernel on this interpreter, with its working
 directory set to notebooks/ and small sizes given by environment variables
-(the notebooks default to full size). A cell that raises fails the test with
+(the notebooks default to full size); the kernel inherits the suite's
+compile settings (``tests/conftest.py``). A cell that raises fails the test with
 that cell's traceback. So does a Python warning printed by a cell, the
 notebook's counterpart of the suite's ``filterwarnings = error``.
 """
 
 import json
 import math
-import os
 import pathlib
 import re
 import sys
@@ -26,10 +26,6 @@ NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("*.ipynb"))
 # programs, and compiling them takes most of the time. 16 push-sweep samples are
 # one chunk of 16: the push sweep compiles two programs (chunks of 16 and of 3).
 SMALL = {"JAXMPC_NB_DURATION": "1.0", "JAXMPC_NB_SAMPLES": "16", "JAXMPC_NB_STEPS": "3", "JAXMPC_NB_TUNE_SAMPLES": "4"}
-# Without XLA's CPU backend (LLVM) optimisation the batched loop compiles in
-# about a third less time (26 s instead of 39 s on 2 loaded cores). The test
-# kernel only has to run the notebook, not run it fast.
-FAST_COMPILE_XLA_FLAG = "--xla_backend_optimization_level=0"
 CELL_TIMEOUT_S = 300
 
 # How warnings.showwarning prints a warning: "file:line: SomeWarning: message".
@@ -130,7 +126,6 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
     kernel = _kernel_for_this_interpreter(tmp_path / "jupyter")
     for key, value in {**SMALL, "JAXMPC_NB_OUT": str(tmp_path / "out")}.items():
         monkeypatch.setenv(key, value)  # the kernel inherits this environment
-    monkeypatch.setenv("XLA_FLAGS", f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE_XLA_FLAG}".strip())
 
     nb = nbformat.read(path, as_version=4)
     if path.name in _PROBES:

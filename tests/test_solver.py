@@ -89,10 +89,9 @@ def test_linear_quadratic_equals_closed_form_kkt(solve8):
         # to 1e-15; drop them in favour of their linear limit by replacing inertia in the residual.
         return jnp.concatenate([jnp.ravel(x) for x in jaxmpc.equality_residuals(p, X, U)])
 
-    A = np.asarray(jax.jacfwd(eqs)(w0))
-    b = -np.asarray(eqs(w0))
-    H = np.asarray(jax.hessian(lambda w: jaxmpc.objective(p, *split(w)))(w0))
-    g = np.asarray(jax.grad(lambda w: jaxmpc.objective(p, *split(w)))(w0))
+    A, b, H, g = map(np.asarray, jax.jit(lambda w: (  # one program, not one per operation
+        jax.jacfwd(eqs)(w), -eqs(w), jax.hessian(lambda v: jaxmpc.objective(p, *split(v)))(w),
+        jax.grad(lambda v: jaxmpc.objective(p, *split(v)))(w)))(w0))
     keep = np.abs(A).sum(axis=1) > 0  # masked rows are identically zero
     A, b = A[keep], b[keep]
     # Swing r and padding enter neither cost nor constraints when R is zero there; here R > 0.
@@ -529,8 +528,8 @@ def test_closed_form_stage_jacobians_match_autodiff():
         z = _layout.encode(jaxmpc.Guess(q.xd.at[0].set(q.x0), q.uref), q, lay)
         V = _rollout.stage_variables(z, q, lay)
         Xs = jnp.asarray(np.random.default_rng(0).normal(size=(q.dt.shape[0], 12))) * 0.5
-        A, B = _condensed.stage_jacobians(Xs, V, data, q)
-        A2, B2 = jax.vmap(jax.jacfwd(_stage_next, argnums=(0, 1)), in_axes=(0, 0, 0, None))(Xs, V, data, q)
+        A, B = jax.jit(_condensed.stage_jacobians)(Xs, V, data, q)
+        A2, B2 = jax.jit(jax.vmap(jax.jacfwd(_stage_next, argnums=(0, 1)), in_axes=(0, 0, 0, None)))(Xs, V, data, q)
         np.testing.assert_allclose(np.asarray(A), np.asarray(A2), atol=1e-12)
         np.testing.assert_allclose(np.asarray(B), np.asarray(B2), atol=1e-12)
 
@@ -605,11 +604,14 @@ def test_gauss_newton_part_is_jtwj_of_the_rollout():
         X, U = _rollout.decode(zz, p, lay)
         return U.reshape(-1, 4, 2, 3)[lay.slot_stage, lay.slot_foot, 0, :]
 
-    J = jax.jacfwd(residual)(z)
-    G = jax.jacfwd(arms)(z)  # (S, 3, n)
-    mu = jnp.where(lay.slot_valid, lam[4 * 16:], 0.0) / p.lmax
-    expected = 2 * J.T @ J + jnp.einsum("s,san,sam->nm", mu, G, G)
-    got = _condensed.derivatives(z, lam, p, lay).hess_gn
+    @jax.jit  # one program, not one per operation
+    def both(z, lam):
+        J = jax.jacfwd(residual)(z)
+        G = jax.jacfwd(arms)(z)  # (S, 3, n)
+        mu = jnp.where(lay.slot_valid, lam[4 * 16:], 0.0) / p.lmax
+        return 2 * J.T @ J + jnp.einsum("s,san,sam->nm", mu, G, G), _condensed.derivatives(z, lam, p, lay).hess_gn
+
+    expected, got = both(z, lam)
     np.testing.assert_allclose(np.asarray(got), np.asarray(expected), atol=1e-10 * float(jnp.abs(expected).max()))
 
 

@@ -237,7 +237,7 @@ def test_chunks_split_over_a_device_mesh_give_the_same_results(chunked, tmp_path
     path.write_text(sweep_config_to_toml(SMALL))
     mesh = tmp_path / "mesh"
     res = _cli("sweep", str(path), "--out", str(mesh), "--no-progress", "--no-report", timeout=300,
-               env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+               env={"XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"})
     assert res.returncode == 0, res.stderr[-2000:]
     assert "on 2 devices" in res.stdout, res.stdout
     _same(_sweep.load_sweep(chunked[0]), _sweep.load_sweep(mesh))

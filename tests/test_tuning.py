@@ -1,14 +1,17 @@
 """Tuning Q and R through the closed loop: the gradient, the tuner, its files and its configuration.
 
-One training set (2 s trot at 1 m/s, 4 rollouts with pushes, float64, the
-solver at tolerance 1e-9) serves the finite-difference check and the tuner
-runs, so they share one compiled gradient and one compiled forward loss.
+One loop (a 1.9 s flying trot at 1 m/s, 4 rollouts, float64, the solver at
+tolerance 1e-9, the period and the duty factor tuned beside the weights)
+serves the finite-difference checks, the batch with falls and failed solves
+and the tuner runs: they differ only in data, so they share one compiled
+gradient and one compiled forward loss.
 
 Tolerances:
     GRAD_RTOL: closed-loop gradient of the batch loss in each of the 34
-        nonzero log-weights against central differences (step 1e-4 in the
-        log).  Measured worst relative error 6.5e-6 (most entries ~1e-6); the
-        floor is 5x that.  At the default solver tolerance 1e-6 the solutions
+        nonzero log-weights and the two timing factors against central
+        differences (step 1e-4 in the log).  Measured worst relative error
+        1.1e-5 (median 2e-8; timing 7e-8) on the pushed batch; the floor is
+        about 3x that.  At the default solver tolerance 1e-6 the solutions
         themselves are only that accurate and the same check gives ~1e-2.
 """
 
@@ -28,31 +31,39 @@ from jaxmpc._params import Weights
 from jaxmpc._sweep_config import Dist, PushSpec, SweepConfig
 from jaxmpc._sweep_draws import load_weights, scenarios
 from jaxmpc._tuning_config import TuneConfig, load_tune_config, tune_config_from_dict, tune_config_to_toml
-from jaxmpc._tuning_loss import LossSpec, batch_loss, params_from_weights
+from jaxmpc._tuning_loss import params_from_weights
 
 GRAD_RTOL = 3e-5
 TOL = 1e-9
 PUSH = PushSpec(impulse=Dist("uniform", (10.0, 30.0)), direction=Dist("uniform", (0.0, 360.0)),
                 time=Dist("uniform", (0.5, 1.0)))
-SMALL = TuneConfig(start="ones", steps=4, learning_rate=0.3, tolerance=TOL,
-                   train=SweepConfig(duration=2.0, samples=4, seed=3, chunk=4, push=PUSH),
-                   validation=SweepConfig(duration=2.0, samples=4, seed=4, chunk=4, push=PUSH))
+# Pushes of 5 or 120 N s: the gradient checks' batch, where the 120 N s pushes knock the robot over.
+HARD = dataclasses.replace(PUSH, impulse=Dist("choice", (5.0, 120.0)))
+# The flying trot (its lift-offs and touchdowns are apart, so its duty factor moves
+# without adding phases) with the period and the duty factor tuned beside the weights:
+# one compiled gradient and one compiled loss for every test below that runs a loop.
+SMALL = TuneConfig(gait="flying_trot", start="ones", tune_period=True, tune_duty=True, steps=4, learning_rate=0.3,
+                   tolerance=TOL, train=SweepConfig(duration=1.9, samples=4, seed=3, chunk=4, push=PUSH),
+                   validation=SweepConfig(duration=1.9, samples=4, seed=4, chunk=4, push=PUSH))
 
 
 def _cli(*args, timeout=120):
     return subprocess.run([sys.executable, "-m", "jaxmpc", *args], capture_output=True, text=True, timeout=timeout)
 
 
-def _setup(weights):
-    params, free = params_from_weights(weights)
-    train = scenarios(SMALL.train, np.arange(SMALL.train.samples), weights)
-    return params, free, train, _tuning._solver_loop(SMALL.train, TOL)
+def _setup(weights, push=PUSH):
+    params, free = params_from_weights(weights, period=True, duty=True)
+    sweep = dataclasses.replace(SMALL.train, push=push)
+    train = scenarios(sweep, np.arange(sweep.samples), weights)
+    return params, free, train, _tuning.tuning_set(SMALL).config  # the loop sized for the timing ranges
 
 
 def test_closed_loop_gradient_matches_central_differences():
-    params, free, train, loop = _setup(Weights())  # Table I: its two zero entries stay fixed
+    params, free, train, loop = _setup(Weights(), HARD)  # Table I: its two zero entries stay fixed
     (loss, terms), grad = _tuning.loss_and_grad(params, free, train, loop, SMALL.loss)
-    assert np.isfinite(float(loss))  # two of the four fall: their frozen fall states are in the loss
+    assert np.isfinite(float(loss))
+    fallen = np.asarray(terms.fallen)
+    assert np.any(fallen) and not np.all(fallen)  # their frozen fall states are in the loss
     assert int(np.sum(np.asarray(terms.failures))) == 0
     assert float(grad.log_q[0]) == 0.0 and float(grad.log_q[1]) == 0.0  # x, y: weight 0, not tuned
 
@@ -69,20 +80,23 @@ def test_closed_loop_gradient_matches_central_differences():
             assert abs(g - fd) <= GRAD_RTOL * abs(fd), (name, k, g, fd)
             checked += 1
     assert checked == 34
+    for name in ("log_period", "log_duty"):  # the gradient of the piece the pushes leave (see below)
+        shift = lambda x: params._replace(**{name: getattr(params, name) + x})  # noqa: E731
+        fd = (f(shift(h)) - f(shift(-h))) / (2 * h)
+        assert abs(float(getattr(grad, name)) - fd) <= GRAD_RTOL * abs(fd), (name, float(getattr(grad, name)), fd)
 
 
 def test_gradient_of_a_batch_with_a_fall_and_failed_solves_is_finite():
-    """A rollout pushed over and solves cut off at 8 iterations: counted, zero gradient, never NaN."""
-    params, free = params_from_weights(Weights())
-    hard = dataclasses.replace(SMALL.train, push=dataclasses.replace(PUSH, impulse=Dist("choice", (5.0, 120.0))))
-    batch = scenarios(hard, np.arange(4))
-    loop = _tuning._solver_loop(hard, 1e-6)
-    loop = dataclasses.replace(loop, solver=dataclasses.replace(loop.solver, max_iterations=8))
-    fn = jax.jit(jax.value_and_grad(batch_loss, has_aux=True), static_argnames=("config", "spec"))
-    (loss, terms), grad = fn(params, free, batch, loop, LossSpec())
-    assert np.any(np.asarray(terms.fallen)) and not np.all(np.asarray(terms.fallen))
-    failures, solves = int(np.sum(np.asarray(terms.failures))), int(np.sum(np.asarray(terms.solves)))
-    assert 0 < failures < solves, (failures, solves)
+    """Rollouts pushed over, and one whose model's legs are too short for its solves to converge (the
+    reach (23) of 0.2 m: infeasible): counted, zero gradient, never NaN."""
+    params, free, batch, loop = _setup(Weights(), HARD)
+    short = np.where(np.arange(4) == 0, 0.2, batch.model.lmax_mpc)
+    batch = batch._replace(model=dataclasses.replace(batch.model, lmax_mpc=short))
+    (loss, terms), grad = _tuning.loss_and_grad(params, free, batch, loop, SMALL.loss)
+    fallen, failures = np.asarray(terms.fallen), np.asarray(terms.failures)
+    assert np.any(fallen) and not np.all(fallen)
+    assert failures[0] > 0 and np.all(failures[1:] == 0), failures
+    assert int(np.sum(failures)) < int(np.sum(np.asarray(terms.solves)))
     assert np.isfinite(float(loss))
     leaves = [np.asarray(g) for g in jax.tree_util.tree_leaves(grad)]
     assert all(np.all(np.isfinite(g)) for g in leaves)
@@ -92,28 +106,23 @@ def test_gradient_of_a_batch_with_a_fall_and_failed_solves_is_finite():
 def test_gait_timing_gradient_matches_central_differences():
     """Remark 3's gait timing: the period's and the stance durations' scale factors, through every gait time.
 
-    The flying trot (its lift-offs and touchdowns are apart, so its duty
-    factor moves without adding phases), unpushed rollouts of 1.9 s (no phase
-    start at the end of the run): the loss is smooth in the timing there.  A
-    push is applied at the first phase start after its time and a fall
-    freezes the state, so with pushes the loss jumps where a phase start
-    crosses a push time or a fall moves a sub-step; the gradient is that of
-    the piece.  Measured relative errors 5e-8 (period) and 3e-8 (duty).
+    Unpushed rollouts of 1.9 s (no phase start at the end of the run): the loss
+    is smooth in the timing there.  A push is applied at the first phase start
+    after its time and a fall freezes the state, so with pushes the loss jumps
+    where a phase start crosses a push time or a fall moves a sub-step; the
+    gradient is that of the piece.  Measured relative errors 5e-8 (period) and
+    3e-8 (duty).
     """
-    from jaxmpc._sweep_config import PushSpec
-
-    config = dataclasses.replace(SMALL, gait="flying_trot", start="table1", tune_period=True, tune_duty=True,
-                                 train=dataclasses.replace(SMALL.train, duration=1.9, push=PushSpec()))
-    params, free, train, loop, spec = _tuning.tuning_set(config)
+    params, free, train, loop = _setup(Weights(), push=PushSpec())
     assert float(params.log_period) == 0.0 and float(params.log_duty) == 0.0
-    (_, terms), grad = _tuning.loss_and_grad(params, free, train, loop, spec)
+    (_, terms), grad = _tuning.loss_and_grad(params, free, train, loop, SMALL.loss)
     assert not np.any(np.asarray(terms.fallen)) and int(np.sum(np.asarray(terms.failures))) == 0
 
     h = 1e-4
     for name in ("log_period", "log_duty"):
         def f(x):
             shifted = params._replace(**{name: getattr(params, name) + x})
-            return float(_tuning.loss_only(shifted, free, train, loop, spec)[0])
+            return float(_tuning.loss_only(shifted, free, train, loop, SMALL.loss)[0])
 
         fd = (f(h) - f(-h)) / (2 * h)
         g = float(getattr(grad, name))
@@ -150,7 +159,7 @@ def test_tuner_lowers_the_loss_and_writes_its_folder(tuned):
     out, result = tuned
     h = result.history
     assert h["train_loss"].size == SMALL.steps + 1
-    # From all-ones weights, 4 Adam steps: measured training 55.0 → 44.5, validation 61.9 → 43.8.
+    # From all-ones weights, 4 Adam steps: measured training 15.3 → 3.18, validation 20.0 → 4.26.
     assert h["train_loss"][-1] < 0.9 * h["train_loss"][0]
     assert h["validation_loss"][-1] < 0.9 * h["validation_loss"][0]
     assert np.all(np.isfinite(h["validation_loss"]))
