@@ -619,10 +619,11 @@ def test_structured_barrier_matches_dense():
     p = jaxmpc.scenario_problem("trot", 1.0, seed=5)
     lay = _layout.layout(p, 16, 4)
     z = _layout.encode(jaxmpc.Guess(p.xd.at[0].set(p.x0), p.uref), p, lay)
-    der = _condensed.derivatives(z, jnp.ones(80), p, lay)
+    der = jax.jit(_condensed.derivatives)(z, jnp.ones(80), p, lay)  # one program, not one per operation
     D = jnp.linspace(0.5, 3.0, 80)
     dense = (der.jac_g.T * D[None, :]) @ der.jac_g
-    np.testing.assert_allclose(np.asarray(_interior_point.barrier(der.jac_g, D, z.shape[0])), np.asarray(dense), atol=1e-12)
+    structured = jax.jit(_interior_point.barrier, static_argnums=2)(der.jac_g, D, z.shape[0])
+    np.testing.assert_allclose(np.asarray(structured), np.asarray(dense), atol=1e-12)
 
 
 # Table III cases A–C set R = 0: the problem is then singular along directions the

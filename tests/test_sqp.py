@@ -106,7 +106,7 @@ def test_real_time_iteration_is_one_quadratic_program():
     assert int(cold.iterations) == 1 and int(cold.status) == jaxmpc.Status.MAX_ITERATIONS
     # From a cold start one step already removes most of the cost's excess over the optimum.
     lay = _layout.layout(p, 16, 4)
-    start = float(_rollout.cost(_layout.encode(seed, p, lay), p, lay))
+    start = float(jax.jit(lambda g, q: _rollout.cost(_layout.encode(g, q, lay), q, lay))(seed, p))  # one program
     assert float(cold.objective - full.objective) < 0.2 * (start - float(full.objective))
     # From the solution itself the one step stays there and finds it converged.
     warm = solve(p, jaxmpc.Guess(full.X, full.U), rti)
