@@ -12,7 +12,8 @@ Tolerances:
         differences (step 1e-4 in the log).  Measured worst relative error
         1.1e-5 (median 2e-8; timing 7e-8) on the pushed batch; the floor is
         about 3x that.  At the default solver tolerance 1e-6 the solutions
-        themselves are only that accurate and the same check gives ~1e-2.
+        themselves are less accurate and the same check gives 1.1e-4 (worst;
+        median 1.5e-6).
 """
 
 import dataclasses
