@@ -8,8 +8,8 @@ import os
 # The suite checks results, not speed, and most of its time is XLA compiling for
 # the CPU. Without LLVM's optimisation and XLA's new CPU fusion emitters the
 # programs compile in far less time and run slower, which the suite barely sees;
-# the arithmetic is the same IEEE float64 (round-off aside), and every tolerance
-# below holds with XLA's defaults too (``JAXMPC_TEST_XLA_DEFAULTS=1`` runs the
+# the arithmetic is the same IEEE float64 (round-off aside), and the tests'
+# tolerances hold with XLA's defaults too (``JAXMPC_TEST_XLA_DEFAULTS=1`` runs the
 # suite that way). Set before JAX starts its CPU client, and inherited by the
 # processes the tests start (command line, notebooks, sweeps). The benchmarks
 # keep XLA's defaults. The environment's own XLA_FLAGS come after, so they win.

@@ -266,7 +266,7 @@ def test_ctrl_c_exits_at_once_with_one_line(tmp_path):
     line = ""
     while time.time() < deadline and not line.startswith("jaxmpc run:"):
         line = proc.stdout.readline() or line  # the header, printed just before the compile starts
-    time.sleep(2.0)  # into the compile (about 10 s or more with the cache off)
+    time.sleep(2.0)  # into the compile (several seconds with the cache off, at the suite's settings too)
     sent = time.time()
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=60)

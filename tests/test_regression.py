@@ -7,9 +7,10 @@ reproduces it bit for bit on this machine.
 
 Tolerances: iteration counts and statuses must be equal; floating-point
 outputs agree to ``RTOL`` relative (and ``ATOL`` absolute for entries near
-zero).  On the machine that wrote the file the comparison is exact; another
-CPU may reorder reductions (different vector widths), which moves results by
-round-off, as vmap does (tests/test_closed_loop.py BATCH_TOL: ~1e-13
+zero).  On the machine that wrote the file, with XLA's default compile
+settings, the comparison is exact; the suite's settings (tests/conftest.py)
+and another CPU (different vector widths) reorder operations, which moves
+results by round-off, as vmap does (tests/test_closed_loop.py BATCH_TOL: ~1e-13
 measured, bound 1e-9).
 """
 
