@@ -1,7 +1,7 @@
 """Batched solves on the CPU: one member at a time, queued lock step, whole batch in lock step.
 
-    python benchmarks/batched.py                 # trot, batches 64, 256, 1024
-    python benchmarks/batched.py --gait bound --batches 64,256
+    python benchmarks/batched.py                 # trot, bound, rotary gallop; batches 16, 64, 256, 1024
+    python benchmarks/batched.py --gaits bound --batches 64,256
 
 Three ways of running ``solve_problem`` over one batch of perturbed problems
 (cold case-D starts, float64, tolerances 1e-6):
@@ -19,9 +19,13 @@ problem at a time against 64 in lock step, branched (``lax.cond``, which vmap
 turns into both branches and a selection) and branch-free, and branch-free at
 the queue's width (64 problems, ``QUEUE_SLOTS`` at a time).
 
-Every mode runs in its own process (a real compile, no shared in-memory
-cache); the compile time is the first call's time less the median of the
-timed calls.  Converged: solver status ``SUCCESS``.  Writes the ``batched``
+The modes of one gait run in one process on the same problems: each is
+traced, lowered and compiled (``lower(...).compile()``, timed) with JAX's
+in-memory caches cleared (a real compile, nothing reused from another
+mode) and called once, and the timed calls go in rounds, every mode once
+per round, so that the ratio of two modes is taken round by round under
+one load (this machine's speed drifts within minutes).  Each step-cost row runs in its own process.  Converged: solver
+status ``SUCCESS``.  Writes the ``batched``
 section of ``benchmarks/RESULTS.md`` and of ``docs/solver.md``; progress goes to stderr.
 """
 
@@ -47,7 +51,7 @@ LABELS = {"map": "`lax.map`, one at a time (`chunk=1`)",
           "queue": f"queued lock step, {QUEUE_SLOTS} slots (`chunk=\"queue\"`)",
           "vmap": "whole batch in lock step (`chunk=None`)"}
 VMAP_MAX_BATCH = 256  # the whole-batch mode pays the slowest member's iterations for every member
-REPEATS = 5
+REPEATS = 7
 STEP_BATCH, STEP_REPEATS = 64, 5
 
 
@@ -58,7 +62,15 @@ def _problems(gait: str, n: int, seed0: int):
     return stack(problems), sized_options(problems)
 
 
-def worker_throughput(gait: str, mode: str, batches: list[int]) -> list[dict]:
+def worker_throughput(gait: str, batches: list[int]) -> list[dict]:
+    """Every mode on the same problems in this one process, timed in turns.
+
+    Each mode is traced, lowered and compiled (``lower(...).compile()``, timed) with JAX's in-memory
+    caches cleared first (nothing of another mode's is reused) and called once; then ``REPEATS`` rounds, each calling
+    every mode once, the order rotated by one per round.  Timing in turns gives each round's ratio
+    of two modes under the same load: this machine's speed drifts by tens of percent within minutes,
+    which separate runs, one mode after another, would read as a difference between the modes.
+    """
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -67,22 +79,31 @@ def worker_throughput(gait: str, mode: str, batches: list[int]) -> list[dict]:
     rows = []
     for n in batches:
         P, options = _problems(gait, n, 5000)
-        chunk = MODES[mode]
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(jaxmpc.solve_problem(P, options, chunk=chunk))
-        first = time.perf_counter() - t0
-        times = []
-        for _ in range(REPEATS):
+        modes = [m for m in MODES if m != "vmap" or n <= VMAP_MAX_BATCH]
+        calls, compile_s, outs = {}, {}, {}
+        for mode in modes:
+            # Compiled ahead of time: the executable outlives the cache clearing before the next mode's.
+            jax.clear_caches()
             t0 = time.perf_counter()
-            jax.block_until_ready(jaxmpc.solve_problem(P, options, chunk=chunk))
-            times.append(time.perf_counter() - t0)
-        it, status = np.asarray(out.iterations), np.asarray(out.status)
-        med = float(np.median(times))
-        rows.append({"gait": gait, "mode": mode, "batch": n, "compile_s": max(first - med, 0.0),
-                     "median_s": med, "rates": [n / t for t in times], "mean_iterations": float(it.mean()),
-                     "max_iterations": int(it.max()), "converged": int(np.sum(status == 0)),
-                     "objective": np.asarray(out.objective).tolist()})
-        print(f"  {gait} {mode} batch {n}: {n / med:.0f} solves/s", file=sys.stderr, flush=True)
+            calls[mode] = jax.jit(lambda p, c=MODES[mode]: jaxmpc.solve_problem(p, options, chunk=c)).lower(P).compile()
+            compile_s[mode] = time.perf_counter() - t0
+            outs[mode] = jax.block_until_ready(calls[mode](P))
+        times = {m: [] for m in modes}
+        for r in range(REPEATS):
+            for mode in modes[r % len(modes):] + modes[:r % len(modes)]:
+                t0 = time.perf_counter()
+                jax.block_until_ready(calls[mode](P))
+                times[mode].append(time.perf_counter() - t0)
+        for mode in modes:
+            out, med = outs[mode], float(np.median(times[mode]))
+            it, status = np.asarray(out.iterations), np.asarray(out.status)
+            paired = [a / b for a, b in zip(times["map"], times[mode])]  # > 1: this mode is faster than lax.map
+            rows.append({"gait": gait, "mode": mode, "batch": n, "compile_s": compile_s[mode],
+                         "median_s": med, "rates": [n / t for t in times[mode]], "paired": paired,
+                         "mean_iterations": float(it.mean()), "max_iterations": int(it.max()),
+                         "converged": int(np.sum(status == 0)), "objective": np.asarray(out.objective).tolist()})
+            print(f"  {gait} {mode} batch {n}: {n / med:.0f} solves/s, {np.median(paired):.2f} × lax.map's",
+                  file=sys.stderr, flush=True)
     return rows
 
 
@@ -198,14 +219,14 @@ def _run_worker(args: list[str]):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--gait", default="trot")
-    ap.add_argument("--batches", default="64,256,1024")
+    ap.add_argument("--gaits", default="trot,bound,rotary_gallop")
+    ap.add_argument("--batches", default="16,64,256,1024")
     ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
         kind, *rest = args.worker
         if kind == "throughput":
-            result = worker_throughput(rest[0], rest[1], [int(b) for b in rest[2].split(",")])
+            result = worker_throughput(rest[0], [int(b) for b in rest[1].split(",")])
         else:
             result = worker_step(rest[0], rest[1], int(rest[2]))
         print(json.dumps(result))
@@ -216,31 +237,41 @@ def main(argv=None) -> int:
     started = time.strftime("%Y-%m-%d %H:%M %Z")
     info = _machine.machine_info()  # at the start: the commit is the code that runs
     batches = [int(b) for b in args.batches.split(",")]
+    gaits = [g for g in args.gaits.split(",") if g]
     rows = []
-    for mode in MODES:
-        todo = [b for b in batches if mode != "vmap" or b <= VMAP_MAX_BATCH]
-        print(f"[batched] {args.gait} {mode} {todo}", file=sys.stderr, flush=True)
-        rows += _run_worker(["throughput", args.gait, mode, ",".join(map(str, todo))])
+    for gait in gaits:
+        print(f"[batched] {gait}: {', '.join(MODES)} at batches {batches}", file=sys.stderr, flush=True)
+        rows += _run_worker(["throughput", gait, ",".join(map(str, batches))])
     steps = []
     for mode, width in (("one at a time", 1), ("lock step, branched", STEP_BATCH),
                         ("lock step, branch-free", STEP_BATCH), ("lock step, branch-free", QUEUE_SLOTS)):
         print(f"[batched] step cost: {mode}, width {width}", file=sys.stderr, flush=True)
-        steps.append(_run_worker(["step", args.gait, mode, str(width)]))
+        steps.append(_run_worker(["step", gaits[0], mode, str(width)]))
 
-    by = {(r["mode"], r["batch"]): r for r in rows}
-    table = ["| batch | mode | compile s | solves/s (median) | min–max | mean iterations | slowest member | "
-             "converged | ÷ `lax.map` |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for n in batches:
-        base = by[("map", n)]
-        for mode in MODES:
-            r = by.get((mode, n))
-            if r is None:
-                continue
-            rate = n / r["median_s"]
-            dev = max(abs(a - b) / max(abs(b), 1.0) for a, b in zip(r["objective"], base["objective"]))
-            table.append(f"| {n} | {LABELS[mode]} | {r['compile_s']:.0f} | {rate:,.0f} | {min(r['rates']):,.0f}–"
-                         f"{max(r['rates']):,.0f} | {r['mean_iterations']:.2f} | {r['max_iterations']} | "
-                         f"{r['converged']}/{n} | {rate / (n / base['median_s']):.2f} (objectives ≤ {dev:.0e} apart) |")
+    by = {(r["gait"], r["mode"], r["batch"]): r for r in rows}
+    table = []
+    for gait in gaits:
+        table += [f"#### {gait}", "",
+                  "| batch | mode | compile s | solves/s (median) | min–max | mean iterations | slowest member | "
+                  "converged | ÷ `lax.map` | per round, min–max | objectives apart (relative, largest) |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for n in batches:
+            base = by[(gait, "map", n)]
+            for mode in MODES:
+                r = by.get((gait, mode, n))
+                if r is None:
+                    continue
+                dev = max(abs(a - b) / max(abs(b), 1.0) for a, b in zip(r["objective"], base["objective"]))
+                table.append(f"| {n} | {LABELS[mode]} | {r['compile_s']:.0f} | {n / r['median_s']:,.0f} | "
+                             f"{min(r['rates']):,.0f}–{max(r['rates']):,.0f} | {r['mean_iterations']:.2f} | "
+                             f"{r['max_iterations']} | {r['converged']}/{n} | {np.median(r['paired']):.2f} | "
+                             f"{min(r['paired']):.2f}–{max(r['paired']):.2f} | {dev:.0e} |")
+        table.append("")
+    queued = [r for r in rows if r["mode"] == "queue"]
+    wins = [r for r in queued if np.median(r["paired"]) > 1.0]
+    verdict = (f"The queue against `lax.map`, median of the rounds' ratios: faster in {len(wins)} of {len(queued)} "
+               f"(gait, batch) pairs; from {min(np.median(r['paired']) for r in queued):.2f} to "
+               f"{max(np.median(r['paired']) for r in queued):.2f}.")
     step_table = ["| iteration | µs per member (median) | min–max | XLA MFLOP per member | compile s |",
                   "| --- | --- | --- | --- | --- |"]
     for s in steps:
@@ -249,11 +280,15 @@ def main(argv=None) -> int:
     lines = ["# Batched solves: one at a time, queued lock step, whole batch", "",
              f"Written by `{info['script']}` on {started}, commit `{info['git_commit']}` (git describe --always "
              "--dirty). Do not edit by hand.", "", _machine.machine_table(info), "",
-             f"{args.gait}, N = 2, K = 4, float64, perturbed problems from the case-D seed, one process using "
-             f"every core it is given; solves/s from {REPEATS} timed calls after a compiling one (compile = first "
-             "call less the median). Converged: status `SUCCESS` (tolerances 1e-6). The last column: throughput "
-             "over `lax.map`'s on the same problems, and how far the objectives are from its.", "",
-             *table, "",
+             "N = 2, K = 4, float64, perturbed problems from the case-D seed (the same problems for every mode "
+             "of a gait and batch), one process per gait using every core it is given. Each mode is compiled by "
+             "`lower(...).compile()` with JAX's in-memory caches cleared (compile: that, timed) and called once; "
+             "then "
+             f"{REPEATS} rounds, each calling every mode once in rotated order, so that each round's ratio is "
+             "taken under one load. solves/s: batch over the median time. ÷ `lax.map`: the median over the rounds "
+             "of `lax.map`'s time over this mode's (above 1: faster than one at a time), with the rounds' range. "
+             "Converged: status `SUCCESS` (tolerances 1e-6).", "",
+             *table, verdict, "",
              f"Cost of one iteration per member ({STEP_BATCH} different problems at their starting point, each "
              f"iteration repeated {STEP_REPEATS} times, the given number in lock step at a time, this process pinned "
              "to one core; XLA's operation count of one "
@@ -261,9 +296,9 @@ def main(argv=None) -> int:
              "member; compile: `lower(...).compile()`):", "", *step_table]
     _machine.write_section(ROOT / "benchmarks" / "RESULTS.md", "batched", "\n".join(lines))
     doc = [f"From `benchmarks/batched.py` at commit `{info['git_commit']}` ({started}; machine, versions and "
-           "settings: the `batched` section of `benchmarks/RESULTS.md`):", "", *table, "", *step_table]
+           "settings: the `batched` section of `benchmarks/RESULTS.md`):", "", *table, verdict, "", *step_table]
     _machine.write_section(ROOT / "docs" / "solver.md", "batched", "\n".join(doc))
-    print("\n".join(table + [""] + step_table))
+    print("\n".join(table + [verdict, ""] + step_table))
     return 0
 
 

@@ -97,7 +97,7 @@ def figures(md: str) -> list[tuple[str, str, str | None]]:
                     f"convergence:{gait}"))
         out.append((f"{gait}: perturbed problems (e), mean iterations", _find(tabs, e, "mean iters", row),
                     f"convergence:{gait}"))
-    q = {1: r"^Batched solves"}
+    q = {1: r"^Batched solves", 4: r"^trot$"}
     for batch in (64, 1024):
         out.append((f"trot: batch {batch}, queued lock step ÷ `lax.map` (batched.py, same run)",
                     _find(tabs, q, "÷ `lax.map`", lambda r, b=batch: r.get("batch") == str(b)
