@@ -24,9 +24,10 @@ traced, lowered and compiled (``lower(...).compile()``, timed) with JAX's
 in-memory caches cleared (a real compile, nothing reused from another
 mode) and called once, and the timed calls go in rounds, every mode once
 per round, so that the ratio of two modes is taken round by round under
-one load (this machine's speed drifts within minutes).  Each step-cost row runs in its own process.  Converged: solver
-status ``SUCCESS``.  Writes the ``batched``
-section of ``benchmarks/RESULTS.md`` and of ``docs/solver.md``; progress goes to stderr.
+one load (this machine's speed drifts within minutes).  Each step-cost
+row (the first gait's) runs in its own process.  Converged: solver status
+``SUCCESS``.  Writes the ``batched`` section of ``benchmarks/RESULTS.md``
+and of ``docs/solver.md``; progress goes to stderr.
 """
 
 from __future__ import annotations
@@ -289,8 +290,8 @@ def main(argv=None) -> int:
              "of `lax.map`'s time over this mode's (above 1: faster than one at a time), with the rounds' range. "
              "Converged: status `SUCCESS` (tolerances 1e-6).", "",
              *table, verdict, "",
-             f"Cost of one iteration per member ({STEP_BATCH} different problems at their starting point, each "
-             f"iteration repeated {STEP_REPEATS} times, the given number in lock step at a time, this process pinned "
+             f"Cost of one iteration per member ({gaits[0]}, {STEP_BATCH} different problems at their starting "
+             f"point, each iteration repeated {STEP_REPEATS} times, the given number in lock step at a time, this process pinned "
              "to one core; XLA's operation count of one "
              "bare iteration as lowered (a `while_loop` body, the branched line search's, counted once), per "
              "member; compile: `lower(...).compile()`):", "", *step_table]
