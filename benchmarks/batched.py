@@ -291,8 +291,8 @@ def main(argv=None) -> int:
              "Converged: status `SUCCESS` (tolerances 1e-6).", "",
              *table, verdict, "",
              f"Cost of one iteration per member ({gaits[0]}, {STEP_BATCH} different problems at their starting "
-             f"point, each iteration repeated {STEP_REPEATS} times, the given number in lock step at a time, this process pinned "
-             "to one core; XLA's operation count of one "
+             f"point, each iteration repeated {STEP_REPEATS} times, the given number in lock step at a time, this "
+             "process pinned to one core; XLA's operation count of one "
              "bare iteration as lowered (a `while_loop` body, the branched line search's, counted once), per "
              "member; compile: `lower(...).compile()`):", "", *step_table]
     _machine.write_section(ROOT / "benchmarks" / "RESULTS.md", "batched", "\n".join(lines))
