@@ -13,9 +13,11 @@ import os
 # suite that way). Set before JAX starts its CPU client, and inherited by the
 # processes the tests start (command line, notebooks, sweeps). The benchmarks
 # keep XLA's defaults. The environment's own XLA_FLAGS come after, so they win.
+# A pytest-xdist worker inherits them already prefixed from the controller.
 FAST_COMPILE_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
-if os.environ.get("JAXMPC_TEST_XLA_DEFAULTS") != "1":
-    os.environ["XLA_FLAGS"] = f"{FAST_COMPILE_XLA_FLAGS} {os.environ.get('XLA_FLAGS', '')}".strip()
+_flags = os.environ.get("XLA_FLAGS", "")
+if os.environ.get("JAXMPC_TEST_XLA_DEFAULTS") != "1" and not _flags.startswith(FAST_COMPILE_XLA_FLAGS):
+    os.environ["XLA_FLAGS"] = f"{FAST_COMPILE_XLA_FLAGS} {_flags}".strip()
 
 import jax  # noqa: E402
 
