@@ -120,7 +120,7 @@ def _section_runs(md: str) -> dict[str, str]:
         if heads.get(1) == "jaxmpc solver benchmark" and heads.get(2) == "Section run log" and "section" in header:
             runs = (dict(zip(header, r)) for r in rows)
             return {r["section"]: f"{r['section']} at {r.get('commit', '?')}, {r.get('run started', '?')}"
-                    for r in runs}
+                    + (f", {r['CPU']}" if r.get("CPU") else "") for r in runs}
     return {}
 
 
@@ -130,8 +130,12 @@ def _provenance(md: str, title: str, commit: str) -> str:
     found = re.search(r"\| git_commit \| (\S+) \|", block)
     date = re.search(r"\| date \| ([^|]+) \|", block) or re.search(r"Written by `[^`]+` on ([^(.]+)", block)
     cpu = re.search(r"\| cpu_model \| ([^|]+) \|", block)
-    return (f"{found.group(1) if found else commit}, {date.group(1).strip() if date else '?'}, "
-            f"{cpu.group(1).strip() if cpu else '?'}")
+    flags = re.search(r"\| cpu_flags \| ([^|]+) \|", block)
+    from benchmarks import _machine
+
+    label = _machine.cpu_label({"cpu_model": cpu.group(1).strip() if cpu else "?",
+                                "cpu_flags": flags.group(1) if flags else ""})
+    return f"{found.group(1) if found else commit}, {date.group(1).strip() if date else '?'}, {label}"
 
 
 def main(argv=None) -> int:
@@ -152,10 +156,12 @@ def main(argv=None) -> int:
     lines = ["Written by `benchmarks/before_after.py` from `benchmarks/RESULTS.md` at two points: before, the run "
              f"the batched-solver work started from (commit `{args.before}`), and now (the working tree's file). "
              "Do not edit by hand. Each figure is from one run of its benchmark on this 2-core machine, whose speed "
-             "varies by a factor of two or more between runs, and the CPU model may differ between them (the "
-             "provenance rows), so a ratio of two figures here is indicative only; \"–\" where that run did not "
+             "varies by a factor of two or more between runs, and the CPU model and its vector extension may "
+             "differ between them (the provenance rows; XLA's code runs about twice as fast with AVX-512 as with "
+             "AVX2), so a ratio of two figures here is indicative only; \"–\" where that run did not "
              "measure it. The last column names the solver benchmark's section run that each of its figures "
-             "comes from now (its section run log: the sections are rerun separately).", "",
+             "comes from now, with its CPU where the section run log recorded it (the sections are rerun "
+             "separately).", "",
              "| quantity | before | now | now from (section, commit, start) |", "| --- | --- | --- | --- |",
              f"| solver benchmark run (commit, date, CPU) | {_provenance(before, 'jaxmpc solver benchmark', b)} | "
              f"{_provenance(after, 'jaxmpc solver benchmark', a)} | the latest section run |",

@@ -1377,9 +1377,10 @@ def build_report(results: dict, info: dict, quick: bool, sz: Sizes, started: str
     out.append("## (i) Where an iteration spends its time (trot, one core)\n\n")
     out.append(parts("profile", "i") + failures("profile"))
     out.append("## Section run log\n\n" + table(
-        ["section", "ok", "attempts", "wall s", "commit", "run started"],
+        ["section", "ok", "attempts", "wall s", "commit", "run started", "CPU"],
         [[n, "yes" if r.get("ok") else "no", r.get("attempts"), f"{r.get('elapsed_s', 0):.0f}",
-          r.get("run", {}).get("git_commit", "–"), r.get("run", {}).get("date", "–")] for n, r in results.items()]))
+          r.get("run", {}).get("git_commit", "–"), r.get("run", {}).get("date", "–"),
+          r.get("run", {}).get("cpu", "not recorded")] for n, r in results.items()]))
     return "".join(out)
 
 
@@ -1477,7 +1478,7 @@ def main(argv=None) -> int:
         log(f"== [{k + 1}/{len(names)}] {name}  (elapsed {_fmt_s(el)}, ETA {_fmt_s(eta)})")
         results[name] = run_section(name, args.quick, timeout, tiny=args.tiny)
         res = results[name]
-        res["run"] = {"git_commit": info["git_commit"], "date": started}
+        res["run"] = {"git_commit": info["git_commit"], "date": started, "cpu": _machine.cpu_label(info)}
         log(f"== {name}: {'ok' if res.get('ok') else 'FAILED'} in {_fmt_s(res.get('elapsed_s', 0))}")
         if not res.get("ok"):
             log(res.get("error", "")[-2000:])
