@@ -44,8 +44,8 @@ def _cpu_flags() -> list[str]:
 def cpu_label(info: dict) -> str:
     """``"model (widest vector extension)"`` from :func:`machine_info`'s ``cpu_model`` and ``cpu_flags``.
 
-    Hosts of one model name can differ in their vector units (XLA's CPU code is
-    about twice as fast with AVX-512 as with AVX2 here), so a figure carries both.
+    Hosts of one model name can differ in their vector units, and in their
+    speed, so a figure carries both.
     """
     flags = set(str(info.get("cpu_flags") or "").split())
     width = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2"

@@ -157,8 +157,8 @@ def main(argv=None) -> int:
              f"the batched-solver work started from (commit `{args.before}`), and now (the working tree's file). "
              "Do not edit by hand. Each figure is from one run of its benchmark on this 2-core machine, whose speed "
              "varies by a factor of two or more between runs, and the CPU model and its vector extension may "
-             "differ between them (the provenance rows; XLA's code runs about twice as fast with AVX-512 as with "
-             "AVX2), so a ratio of two figures here is indicative only; \"–\" where that run did not "
+             "differ between them (the provenance rows: the host changed between runs), so a ratio of two "
+             "figures here is indicative only; \"–\" where that run did not "
              "measure it. The last column names the solver benchmark's section run that each of its figures "
              "comes from now, with its CPU where the section run log recorded it (the sections are rerun "
              "separately).", "",
