@@ -48,7 +48,9 @@ def cpu_label(info: dict) -> str:
     speed, so a figure carries both.
     """
     flags = set(str(info.get("cpu_flags") or "").split())
-    width = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2"
+    # No flags at all: not read (no /proc/cpuinfo, or a results table without the row), not "no AVX2".
+    width = ("AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2" if flags
+             else "vector extension unknown")
     return f"{info.get('cpu_model') or '?'} ({width})"
 
 
